@@ -1,0 +1,44 @@
+"""Strict test configuration (STYLE.md "Tests"): float64, rank promotion raises, fixed keys."""
+
+import os
+import pathlib
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+
+@pytest.fixture
+def key():
+    """A fixed-seed PRNG key, so every test is reproducible."""
+    return jax.random.key(0)
+
+
+@pytest.fixture
+def rng():
+    """A fixed-seed numpy generator for reference computations."""
+    return np.random.default_rng(0)
+
+
+def data_dir() -> pathlib.Path | None:
+    """The shared real-data folder: $MSJAX_DATA, else ../shared/data beside the project."""
+    env = os.environ.get("MSJAX_DATA")
+    candidates = [pathlib.Path(env)] if env else []
+    candidates.append(pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data")
+    for path in candidates:
+        if path.is_dir():
+            return path
+    return None
+
+
+@pytest.fixture
+def shared_data() -> pathlib.Path:
+    """Path of the real-data folder; skips the test with a reason when it is absent."""
+    path = data_dir()
+    if path is None:
+        pytest.skip("real data not found: set $MSJAX_DATA or place it at ../shared/data")
+    return path
