@@ -101,7 +101,9 @@ def unproject(
     return jnp.stack([(p[..., 0] - cx) / fx * d, (p[..., 1] - cy) / fy * d, d], axis=-1)
 
 
-def normalize_pixels(camera: PinholeCamera, pixels: Float[ArrayLike, "*b 2"]) -> Float[Array, "*b 2"]:
+def normalize_pixels(
+    camera: PinholeCamera, pixels: Float[ArrayLike, "*b 2"]
+) -> Float[Array, "*b 2"]:
     """Normalised image coordinates `((u - cx) / fx, (v - cy) / fy)` (the z = 1 plane)."""
     p = as_float(pixels)
     check_last_dims("pixels", p, (2,))

@@ -67,13 +67,18 @@ def _sin_cos_terms(w: Array):
     a = jnp.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, s / theta)
     # 1 - cos t = 2 sin²(t/2) avoids cancellation at small t.
     b = jnp.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, 2.0 * sh * sh / safe_t2)
-    cc = jnp.where(small, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0, (theta - s) / (safe_t2 * theta))
+    cc = jnp.where(
+        small, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0, (theta - s) / (safe_t2 * theta)
+    )
     cos_t = jnp.where(small, 1.0 - t2 / 2.0 + t2 * t2 / 24.0, c)
     return t2, a, b, cc, cos_t
 
 
 def exp(w: Float[ArrayLike, "*b 3"]) -> Float[Array, "*b 3 3"]:
-    """Rotation matrix `Exp(w) = cos t I + (sin t / t) [w]x + ((1 - cos t) / t²) w wᵀ` (Rodrigues)."""
+    """Rotation matrix `Exp(w) = cos t I + (sin t / t) [w]x + ((1 - cos t) / t²) w wᵀ`.
+
+    Rodrigues' formula (Solà 2017 eq. 77), with `t = |w|`.
+    """
     w = as_float(w)
     check_last_dims("w", w, (3,))
     _, a, b, _, cos_t = _sin_cos_terms(w)

@@ -1,0 +1,110 @@
+"""se3: group axioms, exp/log against jaxlie, point transforms against 4x4 matrices."""
+
+import jax
+import jax.numpy as jnp
+import jaxlie
+import numpy as np
+import pytest
+import scipy.linalg
+from jax.test_util import check_grads
+
+from msjax.geometry import se3, so3
+
+from .rotations import rotation_vectors
+
+
+def _random_poses(rng, n):
+    w = rotation_vectors(rng, n)
+    return se3.Pose(so3.exp(w), jnp.asarray(rng.normal(size=(n, 3))))
+
+
+def _assert_pose_close(a, b, atol):
+    np.testing.assert_allclose(np.asarray(a.rotation), np.asarray(b.rotation), atol=atol)
+    np.testing.assert_allclose(np.asarray(a.translation), np.asarray(b.translation), atol=atol)
+
+
+def test_compose_inverse_identity(rng):
+    t = _random_poses(rng, 100)
+    ident = se3.identity((100,))
+    # Products of O(1) orthonormal matrices: rounding only.
+    _assert_pose_close(se3.compose(t, se3.inverse(t)), ident, 1e-12)
+    _assert_pose_close(se3.compose(se3.inverse(t), t), ident, 1e-12)
+    _assert_pose_close(se3.compose(t, ident), t, 1e-15)
+
+
+def test_compose_matches_matrices(rng):
+    a, b = _random_poses(rng, 50), _random_poses(rng, 50)
+    np.testing.assert_allclose(
+        np.asarray(se3.as_matrix(se3.compose(a, b))),
+        np.asarray(se3.as_matrix(a) @ se3.as_matrix(b)),
+        atol=1e-13,
+    )
+    _assert_pose_close(se3.from_matrix(se3.as_matrix(a)), a, 0.0)
+
+
+def test_relative(rng):
+    a, b = _random_poses(rng, 20), _random_poses(rng, 20)
+    _assert_pose_close(se3.compose(a, se3.relative(a, b)), b, 1e-12)
+
+
+def test_transform_points(rng):
+    t = _random_poses(rng, 7)
+    pts = rng.normal(size=(7, 5, 3))
+    m = np.asarray(se3.as_matrix(t))
+    ref = np.einsum("bij,bnj->bni", m[:, :3, :3], pts) + m[:, None, :3, 3]
+    np.testing.assert_allclose(np.asarray(se3.transform_points(t, pts)), ref, atol=1e-13)
+    # One point per pose.
+    np.testing.assert_allclose(np.asarray(se3.transform_points(t, pts[:, 0])), ref[:, 0],
+                               atol=1e-13)
+    # One pose, many points.
+    single = se3.Pose(t.rotation[0], t.translation[0])
+    np.testing.assert_allclose(np.asarray(se3.transform_points(single, pts[0])), ref[0],
+                               atol=1e-13)
+    with pytest.raises(ValueError, match="points must have shape"):
+        se3.transform_points(t, pts[:3])
+
+
+def test_exp_matches_matrix_exponential_and_jaxlie(rng):
+    w = rotation_vectors(rng, 200)
+    xi = np.concatenate([rng.normal(size=(200, 3)), w], axis=-1)
+    ours = np.asarray(se3.as_matrix(se3.exp(xi)))
+    twist = np.zeros((200, 4, 4))
+    twist[:, :3, :3] = np.asarray(so3.hat(w))
+    twist[:, :3, 3] = xi[:, :3]
+    ref = np.stack([scipy.linalg.expm(m) for m in twist])
+    # expm of the 4x4 twist is the exact definition; the closed form agrees to rounding.
+    np.testing.assert_allclose(ours, ref, atol=1e-12)
+    # jaxlie's SE3 tangent is [v, omega] too. Its V matrix loses digits for angles below
+    # ~1e-3 (closed form under cancellation), so compare only above that.
+    big = np.linalg.norm(w, axis=-1) > 1e-3
+    theirs = jax.vmap(lambda x: jaxlie.SE3.exp(x).as_matrix())(xi[big])
+    np.testing.assert_allclose(ours[big], np.asarray(theirs), atol=1e-11)
+
+
+def test_log_inverts_exp(rng):
+    w = rotation_vectors(rng, 200)
+    xi = np.concatenate([rng.normal(size=(200, 3)), w], axis=-1)
+    back = np.asarray(se3.log(se3.exp(xi)))
+    far = np.linalg.norm(w, axis=-1) < np.pi - 1e-3
+    # J_l⁻¹ has a cot(theta/2) term: near pi translation error grows like eps / (pi - theta).
+    np.testing.assert_allclose(back[far], xi[far], atol=1e-9)
+    np.testing.assert_allclose(back[~far], xi[~far], atol=1e-5)
+
+
+def test_gradients_at_identity():
+    check_grads(lambda x: se3.as_matrix(se3.exp(x)), (jnp.zeros(6),), order=1,
+                modes=["fwd", "rev"])
+    check_grads(se3.log, (se3.identity(),), order=1, modes=["fwd", "rev"])
+
+
+@pytest.mark.parametrize("shape", [(), (1,), (3, 2)])
+def test_batch_shapes(rng, shape):
+    t = se3.exp(rng.normal(size=(*shape, 6)))
+    assert t.rotation.shape == (*shape, 3, 3) and t.translation.shape == (*shape, 3)
+    assert se3.log(se3.compose(t, se3.inverse(t))).shape == (*shape, 6)
+
+
+def test_mismatched_batch_raises():
+    bad = se3.Pose(jnp.zeros((2, 3, 3)), jnp.zeros((3, 3)))
+    with pytest.raises(ValueError, match="batch shape"):
+        se3.inverse(bad)
