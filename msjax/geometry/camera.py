@@ -16,7 +16,11 @@ from msjax.geometry._utils import as_float, check_last_dims, lead
 
 
 class PinholeCamera(NamedTuple):
-    """Pinhole intrinsics in pixels; each field is a scalar or has the same batch shape."""
+    """Pinhole intrinsics in pixels.
+
+    Each field is a scalar, or an array of exactly the batch shape of the points or pixels it is
+    used with (no implicit rank promotion); for one camera per batch of n points, `vmap`.
+    """
 
     fx: Float[ArrayLike, "*b"]
     fy: Float[ArrayLike, "*b"]
@@ -70,7 +74,9 @@ class StereoRig(NamedTuple):
     def baseline(self) -> Float[Array, "*b"]:
         """Distance between the two optical centres, in metres."""
         t = as_float(self.right_from_left.translation)
-        return jnp.sqrt(jnp.sum(t * t, axis=-1))
+        n2 = jnp.sum(t * t, axis=-1)
+        ok = n2 > 0
+        return jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1.0)), 0.0)
 
 
 def _intrinsics(camera: PinholeCamera, points: Array):
