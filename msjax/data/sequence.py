@@ -1,0 +1,201 @@
+"""Containers for recorded or simulated data: `Trajectory`, `ImuData`, `CameraStream`, `Sequence`.
+
+`Trajectory` and `ImuData` are pytrees of arrays (they go into `jit`); `CameraStream` and
+`Sequence` are plain frozen dataclasses at the Python boundary that hold numpy arrays and load
+images lazily, one frame at a time. Frames (DESIGN.md §2): world z-up; `T_wb` body (IMU) to world;
+each camera's extrinsic is `T_bc`, camera to body (IMU): `x_b = R_bc x_c + t_bc`.
+"""
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from msjax.geometry import quaternion, se3
+from msjax.geometry.camera import PinholeCamera, StereoRig
+
+
+class Trajectory(NamedTuple):
+    """Poses `T_wb` of a body b in a world frame w at increasing timestamps.
+
+    A pytree of arrays (numpy or JAX), so it passes through `jit` and `vmap`.
+
+    Attributes:
+        timestamps: (n,) seconds, strictly increasing.
+        positions: (n, 3) `p_wb`, the body origin in the world frame (metres).
+        quaternions: (n, 4) `q_wb`, Hamilton `[w, x, y, z]`, body-to-world rotation.
+    """
+
+    timestamps: Float[ArrayLike, " n"]
+    positions: Float[ArrayLike, "n 3"]
+    quaternions: Float[ArrayLike, "n 4"]
+
+    def __len__(self) -> int:
+        return int(np.shape(self.timestamps)[0])
+
+    @property
+    def rotations(self) -> Float[Array, "n 3 3"]:
+        """(n, 3, 3) rotation matrices `R_wb`."""
+        return quaternion.to_matrix(self.quaternions)
+
+    def poses(self) -> se3.Pose:
+        """The poses as an `se3.Pose` batch (body-to-world: `x_w = R x_b + p`)."""
+        return se3.Pose(self.rotations, jnp.asarray(self.positions))
+
+    @classmethod
+    def from_poses(cls, timestamps, poses: se3.Pose) -> "Trajectory":
+        """Build from timestamps and body-to-world `se3.Pose`s."""
+        return cls(
+            jnp.asarray(timestamps),
+            jnp.asarray(poses.translation),
+            quaternion.from_matrix(poses.rotation),
+        )
+
+    @classmethod
+    def from_matrices(cls, timestamps, matrices) -> "Trajectory":
+        """Build from timestamps and (n, 4, 4) body-to-world homogeneous matrices."""
+        return cls.from_poses(timestamps, se3.from_matrix(jnp.asarray(matrices)))
+
+    def as_matrices(self) -> Float[Array, "n 4 4"]:
+        """(n, 4, 4) body-to-world homogeneous matrices."""
+        return se3.as_matrix(self.poses())
+
+    def to_numpy(self) -> "Trajectory":
+        """A copy with numpy float64 arrays (for writers and printing)."""
+        return Trajectory(*(np.asarray(x, dtype=np.float64) for x in self))
+
+    def slice(self, start: int, stop: int | None = None) -> "Trajectory":
+        """Poses `start:stop` (Python slicing semantics)."""
+        return Trajectory(*(np.asarray(x)[start:stop] for x in self))
+
+
+class ImuData(NamedTuple):
+    """IMU samples in the IMU (body) frame.
+
+    Attributes:
+        timestamps: (n,) seconds, strictly increasing.
+        gyro: (n, 3) angular rate `w_m`, rad/s.
+        accel: (n, 3) specific force `a_m`, m/s² (reads +9.81 upwards at rest).
+    """
+
+    timestamps: Float[ArrayLike, " n"]
+    gyro: Float[ArrayLike, "n 3"]
+    accel: Float[ArrayLike, "n 3"]
+
+    def __len__(self) -> int:
+        return int(np.shape(self.timestamps)[0])
+
+
+class GroundTruth(NamedTuple):
+    """Ground-truth body (IMU) states; fields that a source lacks are `None`.
+
+    Attributes:
+        trajectory: body-to-world poses.
+        velocities: (n, 3) world-frame velocity, m/s, or None.
+        gyro_bias: (n, 3) rad/s, or None.
+        accel_bias: (n, 3) m/s², or None.
+    """
+
+    trajectory: Trajectory
+    velocities: Float[Array, "n 3"] | None = None
+    gyro_bias: Float[Array, "n 3"] | None = None
+    accel_bias: Float[Array, "n 3"] | None = None
+
+
+class LazyImages:
+    """A read-only, indexable sequence of images produced on demand by `load(i)`.
+
+    `len(images)` frames; `images[i]` calls `load(i)` (reading a file or rendering a frame)
+    every time, so a long sequence never sits in memory. Negative indices count from the end.
+    """
+
+    def __init__(self, load: Callable[[int], np.ndarray], length: int):
+        if length < 0:
+            raise ValueError(f"length must be >= 0, got {length}")
+        self._load = load
+        self._length = int(length)
+
+    def __len__(self) -> int:
+        return self._length
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        i = int(index)
+        if i < 0:
+            i += self._length
+        if not 0 <= i < self._length:
+            raise IndexError(f"frame {index} out of range for {self._length} frames")
+        return self._load(i)
+
+    def __iter__(self):
+        return (self[i] for i in range(self._length))
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraStream:
+    """One camera: calibration, frame timestamps and lazily loaded images.
+
+    Attributes:
+        name: e.g. "cam0", "visible_left", "thermal_right".
+        modality: "visible" or "thermal".
+        camera: pinhole intrinsics (of the images as stored).
+        resolution: (width, height) in pixels.
+        body_from_camera: `T_bc`, camera to body (IMU) frame.
+        timestamps: (n,) seconds.
+        images: (n) frames; uint8 for visible, uint8 or uint16 for thermal.
+        distortion: radial-tangential coefficients `[k1, k2, p1, p2]` (zeros if rectified).
+    """
+
+    name: str
+    modality: str
+    camera: PinholeCamera
+    resolution: tuple[int, int]
+    body_from_camera: se3.Pose
+    timestamps: np.ndarray
+    images: LazyImages
+    distortion: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4))
+
+    def __post_init__(self):
+        if self.modality not in ("visible", "thermal"):
+            raise ValueError(f"camera {self.name}: modality must be visible or thermal")
+        if len(self.images) != len(self.timestamps):
+            raise ValueError(
+                f"camera {self.name}: {len(self.images)} images but "
+                f"{len(self.timestamps)} timestamps"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class Sequence:
+    """A recording: cameras, IMU, optional ground truth, and which cameras form stereo pairs.
+
+    Attributes:
+        name: sequence name (e.g. "traj1-none-empty", "V1_01_easy").
+        cameras: camera streams by name.
+        imu: IMU samples, or None.
+        groundtruth: body (IMU) ground truth, or None.
+        stereo_pairs: by configuration name, the (left, right) camera names, e.g.
+            `{"visible": ("cam0", "cam1"), "thermal": ("cam2", "cam3")}`.
+        metadata: free-form facts (source, seed, interference intervals, ...).
+    """
+
+    name: str
+    cameras: Mapping[str, CameraStream]
+    imu: ImuData | None = None
+    groundtruth: GroundTruth | None = None
+    stereo_pairs: Mapping[str, tuple[str, str]] = dataclasses.field(default_factory=dict)
+    metadata: Mapping[str, object] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        for pair, (left, right) in self.stereo_pairs.items():
+            for cam in (left, right):
+                if cam not in self.cameras:
+                    raise ValueError(f"stereo pair {pair!r} names unknown camera {cam!r}")
+
+    def stereo_rig(self, pair: str) -> StereoRig:
+        """The `StereoRig` of a stereo pair, from the two cameras' extrinsics."""
+        left, right = (self.cameras[c] for c in self.stereo_pairs[pair])
+        right_from_left = se3.compose(se3.inverse(right.body_from_camera), left.body_from_camera)
+        return StereoRig(left.camera, right.camera, right_from_left)
