@@ -1,0 +1,118 @@
+"""The `msjax` command line.
+
+Commands that exist today (`msjax --help` lists them):
+- `msjax info`: versions, devices and precision of the installed stack.
+- `msjax ransac`: the seeded PnP-RANSAC accuracy study on synthetic 3D-2D problems.
+
+`msjax run` (the full pipeline on the embedded synthetic sequence) arrives with the VIO
+pipeline; until then it is not listed rather than faked.
+"""
+
+import argparse
+import json
+import platform
+import sys
+from collections.abc import Sequence
+
+
+def _info(args: argparse.Namespace) -> int:
+    import jax
+
+    import msjax
+
+    packages: dict[str, str] = {}
+    for name in ("jax", "jaxlib", "equinox", "optimistix", "optax", "numpy", "cv2"):
+        try:
+            module = __import__(name)
+            packages[name] = getattr(module, "__version__", "?")
+        except ImportError:
+            packages[name] = "missing"
+    info = {
+        "msjax": msjax.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "devices": [str(d) for d in jax.devices()],
+        "x64": bool(jax.config.read("jax_enable_x64")),
+    }
+    if args.json:
+        print(json.dumps({**info, "packages": packages}, indent=2))
+    else:
+        for key, value in info.items():
+            print(f"{key:>12}: {value}")
+        for pkg, version in packages.items():
+            print(f"{pkg:>12}: {version}")
+    return 0
+
+
+def _ransac(args: argparse.Namespace) -> int:
+    from msjax.geometry import _study
+
+    if not 0.0 <= args.outliers < 1.0:
+        raise SystemExit(f"msjax ransac: --outliers must be in [0, 1), got {args.outliers}")
+    if args.points < 4 or args.trials < 1:
+        raise SystemExit("msjax ransac: need --points >= 4 and --trials >= 1")
+    report = _study.pnp_ransac_study(
+        trials=args.trials,
+        num_points=args.points,
+        outlier_ratio=args.outliers,
+        noise_px=args.noise,
+        num_hypotheses=args.hypotheses,
+        threshold_px=args.threshold,
+        seed=args.seed,
+    )
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(_study.format_report(report))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="msjax",
+        description="Multi-spectral visual-inertial odometry in JAX.",
+    )
+    parser.add_argument(
+        "--float32",
+        action="store_true",
+        help="compute in float32 (default: float64, as the classical estimators are tested)",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    p = sub.add_parser("info", help="print versions, devices and precision")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=_info)
+
+    p = sub.add_parser(
+        "ransac",
+        help="seeded PnP-RANSAC accuracy study on synthetic 3D-2D correspondences",
+        description="Draws random camera poses and 3D points, adds pixel noise and outliers, "
+        "runs msjax.geometry.pnp_ransac on all trials in one vmap and prints success rate "
+        "and rotation / translation errors.",
+    )
+    p.add_argument("--trials", type=int, default=200, help="number of seeded problems (200)")
+    p.add_argument("--points", type=int, default=200, help="correspondences per problem (200)")
+    p.add_argument("--outliers", type=float, default=0.5, help="outlier fraction (0.5)")
+    p.add_argument("--noise", type=float, default=1.0, help="pixel noise sigma, px (1.0)")
+    p.add_argument("--hypotheses", type=int, default=256, help="RANSAC hypotheses (256)")
+    p.add_argument("--threshold", type=float, default=2.5, help="inlier threshold, px (2.5)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (0)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=_ransac)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", not args.float32)
+    try:
+        return int(args.func(args))
+    except BrokenPipeError:  # output piped into e.g. `head`
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
