@@ -1,5 +1,11 @@
-"""Data: sequences and trajectories, loaders and writers, and the synthetic multispectral world."""
+"""Data: sequences and trajectories, loaders and writers, and the synthetic multispectral world.
 
+Loaders (`euroc`, `kitti`, `tum`, `ms2`, `tno`) read files into the containers of `sequence`;
+malformed files raise `DataFormatError` naming the file and line.
+"""
+
+from msjax.data import euroc, kitti, ms2, tno, tum
+from msjax.data._text import DataFormatError
 from msjax.data.sequence import (
     CameraStream,
     GroundTruth,
@@ -9,4 +15,17 @@ from msjax.data.sequence import (
     Trajectory,
 )
 
-__all__ = ["CameraStream", "GroundTruth", "ImuData", "LazyImages", "Sequence", "Trajectory"]
+__all__ = [
+    "CameraStream",
+    "DataFormatError",
+    "GroundTruth",
+    "ImuData",
+    "LazyImages",
+    "Sequence",
+    "Trajectory",
+    "euroc",
+    "kitti",
+    "ms2",
+    "tno",
+    "tum",
+]

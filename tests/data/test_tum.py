@@ -1,0 +1,56 @@
+"""TUM trajectory reader/writer: scalar-last file order, exact round trip, evo compatibility."""
+
+import numpy as np
+import pytest
+from evo.tools import file_interface
+
+from msjax.data import Trajectory
+from msjax.data._text import DataFormatError
+from msjax.data.tum import read_tum, write_tum
+
+
+def _trajectory(rng, n=20):
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    t = 1403715273.0 + np.cumsum(rng.uniform(0.01, 0.1, n))
+    return Trajectory(t, rng.normal(size=(n, 3)), q)
+
+
+def test_round_trip_exact_and_evo_reads_it(tmp_path, rng):
+    traj = _trajectory(rng)
+    path = tmp_path / "t.txt"
+    write_tum(path, traj)
+    back = read_tum(path)
+    for a, b in zip(traj, back, strict=True):
+        np.testing.assert_array_equal(a, b)  # repr precision: bit-identical
+    evo_traj = file_interface.read_tum_trajectory_file(str(path))
+    np.testing.assert_array_equal(evo_traj.timestamps, traj.timestamps)
+    np.testing.assert_array_equal(evo_traj.positions_xyz, traj.positions)
+    np.testing.assert_array_equal(evo_traj.orientations_quat_wxyz, traj.quaternions)
+
+
+def test_scalar_last_order(tmp_path):
+    path = tmp_path / "t.txt"
+    path.write_text("0 1 2 3 0.1 0.2 0.3 0.9\n")
+    np.testing.assert_array_equal(read_tum(path).quaternions, [[0.9, 0.1, 0.2, 0.3]])
+
+
+def test_bad_rows(tmp_path):
+    path = tmp_path / "t.txt"
+    path.write_text("0 1 2 3 0 0 0 1\n1 1 2 3 0 0 0\n")
+    with pytest.raises(DataFormatError, match=r"t\.txt:2"):
+        read_tum(path)
+
+
+def test_real_files(shared_data):
+    fx = shared_data / "evo_fixtures"
+    gt = read_tum(fx / "freiburg1_xyz-groundtruth.txt")
+    assert len(gt) == 3000  # 3003 lines minus 3 comment lines
+    np.testing.assert_array_equal(gt.positions[0], [1.3563, 0.6305, 1.6380])
+    np.testing.assert_array_equal(gt.quaternions[0], [-0.3986, 0.6132, 0.5962, -0.3311])
+    assert len(read_tum(fx / "freiburg1_xyz-rgbdslam.txt")) == 788
+    # V102.txt logs 4 poses twice at one stamp: strict mode names the first, keep_first drops them
+    with pytest.raises(DataFormatError, match=r"V102\.txt:433: duplicated"):
+        read_tum(fx / "V102.txt")
+    est = read_tum(fx / "V102.txt", duplicates="keep_first")
+    assert len(est) == 807 - 4 and np.all(np.diff(est.timestamps) > 0)
