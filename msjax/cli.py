@@ -3,6 +3,7 @@
 Commands that exist today (`msjax --help` lists them):
 - `msjax info`: versions, devices and precision of the installed stack.
 - `msjax ransac`: the seeded PnP-RANSAC accuracy study on synthetic 3D-2D problems.
+- `msjax eval REF EST`: evo-compatible ATE / RPE / KITTI drift of two trajectory files.
 
 `msjax run` (the full pipeline on the embedded synthetic sequence) arrives with the VIO
 pipeline; until then it is not listed rather than faked.
@@ -100,6 +101,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed (0)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=_ransac)
+
+    from msjax.eval import command as eval_command
+
+    eval_command.add_parser(sub)
     return parser
 
 

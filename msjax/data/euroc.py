@@ -435,7 +435,7 @@ def write_sequence(sequence: Sequence, root: PathLike) -> str:
     if sequence.groundtruth is not None:
         gt = sequence.groundtruth
         traj = gt.trajectory
-        n = len(traj)
+        n = traj.num_poses
         cols = [np.asarray(traj.positions), np.asarray(traj.quaternions)]
         for field in ("velocities", "gyro_bias", "accel_bias"):
             value = getattr(gt, field)

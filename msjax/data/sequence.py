@@ -33,7 +33,9 @@ class Trajectory(NamedTuple):
     positions: Float[ArrayLike, "n 3"]
     quaternions: Float[ArrayLike, "n 4"]
 
-    def __len__(self) -> int:
+    @property
+    def num_poses(self) -> int:
+        """Number of poses n (`len()` would count the three fields of the tuple)."""
         return int(np.shape(self.timestamps)[0])
 
     @property
@@ -85,7 +87,9 @@ class ImuData(NamedTuple):
     gyro: Float[ArrayLike, "n 3"]
     accel: Float[ArrayLike, "n 3"]
 
-    def __len__(self) -> int:
+    @property
+    def num_samples(self) -> int:
+        """Number of samples n (`len()` would count the three fields of the tuple)."""
         return int(np.shape(self.timestamps)[0])
 
 

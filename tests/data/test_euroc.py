@@ -95,7 +95,7 @@ def test_groundtruth_8_columns_and_missing_fields(tmp_path, rng):
     p = tmp_path / "gt.csv"
     p.write_text("#t,p,q\n1000000000,1,2,3,1,0,0,0\n2000000000,1,2,3,1,0,0,0\n")
     gt = read_groundtruth(p)
-    assert gt.velocities is None and len(gt.trajectory) == 2
+    assert gt.velocities is None and gt.trajectory.num_poses == 2
     np.testing.assert_array_equal(gt.trajectory.timestamps, [1.0, 2.0])
 
 
@@ -132,10 +132,10 @@ def test_real_euroc_v101(shared_data):
         seq.cameras["cam1"].body_from_camera.translation,
         [-0.0198435579556, 0.0453689425024, 0.00786212447038],
     )
-    assert len(seq.imu) == 29120
+    assert seq.imu.num_samples == 29120
     assert np.median(np.diff(seq.imu.timestamps)) == pytest.approx(0.005, abs=1e-6)  # 200 Hz
     gt = seq.groundtruth
-    assert len(gt.trajectory) == 2895 and gt.accel_bias is not None
+    assert gt.trajectory.num_poses == 2895 and gt.accel_bias is not None
     np.testing.assert_array_equal(
         gt.trajectory.quaternions[0], [0.069433, -0.824237, -0.106942, -0.551702]
     )
@@ -144,12 +144,12 @@ def test_real_euroc_v101(shared_data):
 def test_real_euroc_v102(shared_data):
     d = shared_data / "euroc_v102_imu_gt"
     imu = read_imu(d / "imu0_data.csv")
-    assert len(imu) == 7999
+    assert imu.num_samples == 7999
     assert np.median(np.diff(imu.timestamps)) == pytest.approx(0.005, abs=1e-6)  # 200 Hz
     np.testing.assert_array_equal(imu.accel[0], [9.218251, 0.3023717083, -3.1544724167])
     gt = read_groundtruth(d / "gt0_data.csv")
-    assert len(gt.trajectory) == 3340
+    assert gt.trajectory.num_poses == 3340
     np.testing.assert_array_equal(gt.gyro_bias[0], [-0.002153, 0.020744, 0.075806])
     full = read_groundtruth(shared_data / "evo_fixtures" / "V102_groundtruth.csv")
-    assert len(full.trajectory) == 16702
+    assert full.trajectory.num_poses == 16702
     np.testing.assert_array_equal(full.trajectory.positions[0], [0.515356, 1.996773, 0.971104])

@@ -63,12 +63,12 @@ def test_bad_pose_files(tmp_path):
 def test_real_kitti(shared_data):
     d = shared_data / "kitti00_imu_gps"
     traj = read_poses(d / "KITTI_00_gt.txt", d / "KITTI_00_gt_times.txt")
-    assert len(traj) == 4541
+    assert traj.num_poses == 4541
     assert traj.timestamps[0] == 0.0 and traj.timestamps[-1] == pytest.approx(470.5816, abs=1e-9)
     np.testing.assert_array_equal(traj.positions[1], [-4.690294e-02, -2.839928e-02, 8.586941e-01])
     assert len(read_times(d / "KITTI_00_gt_times.txt")) == 4541
     imu = read_oxts_imu(d / "KittiEquivBiasedImu.txt.gz")
-    assert len(imu) == 46967  # 46,968 rows minus the seed row (dt == Time)
+    assert imu.num_samples == 46967  # 46,968 rows minus the seed row (dt == Time)
     assert np.all(np.diff(imu.timestamps) > 0)
     assert imu.timestamps[0] == 46536.397971133  # first real sample, after the 1.92 s gap
     np.testing.assert_array_equal(

@@ -45,12 +45,12 @@ def test_bad_rows(tmp_path):
 def test_real_files(shared_data):
     fx = shared_data / "evo_fixtures"
     gt = read_tum(fx / "freiburg1_xyz-groundtruth.txt")
-    assert len(gt) == 3000  # 3003 lines minus 3 comment lines
+    assert gt.num_poses == 3000  # 3003 lines minus 3 comment lines
     np.testing.assert_array_equal(gt.positions[0], [1.3563, 0.6305, 1.6380])
     np.testing.assert_array_equal(gt.quaternions[0], [-0.3986, 0.6132, 0.5962, -0.3311])
-    assert len(read_tum(fx / "freiburg1_xyz-rgbdslam.txt")) == 788
+    assert read_tum(fx / "freiburg1_xyz-rgbdslam.txt").num_poses == 788
     # V102.txt logs 4 poses twice at one stamp: strict mode names the first, keep_first drops them
     with pytest.raises(DataFormatError, match=r"V102\.txt:433: duplicated"):
         read_tum(fx / "V102.txt")
     est = read_tum(fx / "V102.txt", duplicates="keep_first")
-    assert len(est) == 807 - 4 and np.all(np.diff(est.timestamps) > 0)
+    assert est.num_poses == 807 - 4 and np.all(np.diff(est.timestamps) > 0)

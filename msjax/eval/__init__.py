@@ -1,0 +1,51 @@
+"""Evaluation: evo-compatible ATE / RPE, KITTI drift, NEES, chi-square bands, plots, CLI."""
+
+from msjax.eval.association import (
+    AssociationError,
+    associate,
+    pairs_by_index,
+    pairs_by_path,
+    synchronize,
+)
+from msjax.eval.metrics import (
+    KITTI_SEGMENTS,
+    SHORT_SEGMENTS,
+    STATISTICS,
+    AteResult,
+    KittiResult,
+    NeesResult,
+    RpeResult,
+    anees,
+    ate,
+    chi2_band,
+    chi2_ppf,
+    kitti_drift,
+    nees,
+    rpe,
+    rpe_pairs,
+    statistics,
+)
+
+__all__ = [
+    "KITTI_SEGMENTS",
+    "SHORT_SEGMENTS",
+    "STATISTICS",
+    "AssociationError",
+    "AteResult",
+    "KittiResult",
+    "NeesResult",
+    "RpeResult",
+    "anees",
+    "associate",
+    "ate",
+    "chi2_band",
+    "chi2_ppf",
+    "kitti_drift",
+    "nees",
+    "pairs_by_index",
+    "pairs_by_path",
+    "rpe",
+    "rpe_pairs",
+    "statistics",
+    "synchronize",
+]

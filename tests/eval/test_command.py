@@ -1,0 +1,74 @@
+"""`msjax eval` end to end on the evo fixtures: JSON numbers equal evo's; boundary errors exit 2."""
+
+import argparse
+import copy
+import json
+
+import numpy as np
+import pytest
+from evo.core import metrics as evo_metrics
+from evo.core import sync
+from evo.tools import file_interface
+
+from msjax.eval import command
+
+
+def _run(argv):
+    parser = argparse.ArgumentParser(prog="msjax")
+    command.add_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["eval", *argv])
+    return args.func(args)
+
+
+def _evo_reference(gt_path, est_path, delta):
+    gt = (file_interface.read_euroc_csv_trajectory(gt_path) if gt_path.endswith(".csv")
+          else file_interface.read_tum_trajectory_file(gt_path))
+    est = file_interface.read_tum_trajectory_file(est_path)
+    # msjax's Trajectory needs strictly increasing stamps: the command keeps the first of poses
+    # logged twice at one stamp (4 rows of V102.txt); give evo the same rows.
+    keep = np.concatenate([[True], np.diff(est.timestamps) > 0])
+    est.reduce_to_ids(np.flatnonzero(keep))
+    gt, est = sync.associate_trajectories(gt, est)
+    rpe = evo_metrics.RPE(delta=delta)
+    rpe.process_data((gt, est))
+    aligned = copy.deepcopy(est)
+    aligned.align(gt)
+    ape = evo_metrics.APE()
+    ape.process_data((gt, aligned))
+    return gt.num_poses, ape.get_all_statistics(), rpe.get_all_statistics()
+
+
+@pytest.mark.parametrize(
+    "gt,est",
+    [("V102_groundtruth.csv", "V102.txt"),
+     ("freiburg1_xyz-groundtruth.txt", "freiburg1_xyz-rgbdslam.txt")],
+)
+def test_eval_json_matches_evo(shared_data, tmp_path, capsys, gt, est):
+    d = shared_data / "evo_fixtures"
+    out, png = tmp_path / "res.json", tmp_path / "res.png"
+    argv = [str(d / gt), str(d / est), "--delta", "1", "--json", str(out), "--plot", str(png)]
+    assert _run(argv) == 0
+    assert "ape" in capsys.readouterr().out
+    res = json.loads(out.read_text())
+    pairs, ape, rpe = _evo_reference(str(d / gt), str(d / est), 1)
+    assert res["pairs"] == pairs
+    for k, v in ape.items():  # evo acceptance tolerance; observed differences are ~1e-13
+        assert abs(res["ape"][k] - v) <= 1e-6, k
+    for k, v in rpe.items():
+        assert abs(res["rpe"][k] - v) <= 1e-6, k
+    assert res["alignment"]["scale"] == 1.0 and len(res["alignment"]["rotation"]) == 3
+    assert "kitti" not in res  # both runs are well below 100 m of path
+    assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_eval_boundary_errors_exit_2(shared_data, tmp_path, capsys):
+    d = shared_data / "evo_fixtures"
+    gt, est = str(d / "freiburg1_xyz-groundtruth.txt"), str(d / "freiburg1_xyz-rgbdslam.txt")
+    assert _run([str(tmp_path / "missing.txt"), est]) == 2
+    assert "missing.txt" in capsys.readouterr().err
+    assert _run([gt, est, "--offset", "1e6"]) == 2
+    assert "no matching timestamps" in capsys.readouterr().err
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1.0 2.0 3.0\n")
+    assert _run([gt, str(bad)]) == 2
+    assert "bad.txt" in capsys.readouterr().err
