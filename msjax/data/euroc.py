@@ -289,13 +289,14 @@ def read_sequence(root: PathLike, *, name: str | None = None) -> Sequence:
     cam_dirs = sorted(
         (d for d in os.listdir(base) if re.fullmatch(r"cam\d+", d)), key=lambda d: int(d[3:])
     )
+    names = {str(k): str(v) for k, v in meta.get("camera_names", {}).items()}
     cameras = {}
     for cam in cam_dirs:
         folder = os.path.join(base, cam)
         info = read_camera_yaml(os.path.join(folder, "sensor.yaml"))
         t, paths = _read_frames(find_file([os.path.join(folder, "data.csv")]))
-        cameras[cam] = CameraStream(
-            name=cam,
+        cameras[names.get(cam, cam)] = CameraStream(
+            name=names.get(cam, cam),
             modality=info.modality or "visible",
             camera=info.camera,
             resolution=info.resolution,
@@ -389,17 +390,21 @@ def write_sequence(sequence: Sequence, root: PathLike) -> str:
     as zeros and listed as absent in `msjax.json`), and `msjax.json` (name, stereo pairs,
     ground-truth fields, JSON-serialisable metadata; keys that are not are listed under
     `dropped_metadata`). Numbers are written with `repr` precision, times as
-    `ns = round(s * 1e9)`. Cameras must be named `camN` (EuRoC's layout needs it).
+    `ns = round(s * 1e9)`. Cameras not named `camN` are written to `cam0, cam1, ...` in order
+    and their names restored by `read_sequence` (from `msjax.json`'s `camera_names`).
 
     Returns:
         the path of the `mav0` folder.
     """
     base = os.path.join(root, "mav0")
     os.makedirs(base, exist_ok=True)
+    # EuRoC's layout needs camN folders: other names are numbered in order and restored on read.
+    if all(re.fullmatch(r"cam\d+", c) for c in sequence.cameras):
+        folders = {c: c for c in sequence.cameras}
+    else:
+        folders = {c: f"cam{i}" for i, c in enumerate(sequence.cameras)}
     for cam, stream in sequence.cameras.items():
-        if not re.fullmatch(r"cam\d+", cam):
-            raise ValueError(f"camera name {cam!r}: EuRoC folders need names cam0, cam1, ...")
-        folder = os.path.join(base, cam)
+        folder = os.path.join(base, folders[cam])
         os.makedirs(os.path.join(folder, "data"), exist_ok=True)
         ns = ns_from_seconds(stream.timestamps)
         with open(os.path.join(folder, "data.csv"), "w", encoding="utf-8") as f:
@@ -455,6 +460,7 @@ def write_sequence(sequence: Sequence, root: PathLike) -> str:
     meta = {
         "name": sequence.name,
         "stereo_pairs": {k: list(v) for k, v in sequence.stereo_pairs.items()},
+        "camera_names": {folder: cam for cam, folder in folders.items() if folder != cam},
         "groundtruth_fields": gt_fields,
         "metadata": kept,
         "dropped_metadata": dropped,

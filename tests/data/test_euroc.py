@@ -1,5 +1,8 @@
 """EuRoC/ASL reader and writer: exact round trip of a synthetic 4-camera sequence, real files."""
 
+import dataclasses
+import os
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -89,6 +92,27 @@ def test_round_trip_identical(tmp_path, rng):
         np.testing.assert_array_equal(a, b)
     for f in ("velocities", "gyro_bias", "accel_bias"):
         np.testing.assert_array_equal(getattr(seq.groundtruth, f), getattr(back.groundtruth, f))
+
+
+def test_camera_names_other_than_camN_are_restored(tmp_path, rng):
+    seq = _synthetic(rng)
+    rename = {"cam0": "visible_left", "cam1": "visible_right", "cam2": "thermal_left",
+              "cam3": "thermal_right"}
+    cams = {rename[k]: dataclasses.replace(v, name=rename[k]) for k, v in seq.cameras.items()}
+    pairs = {
+        "visible": ("visible_left", "visible_right"),
+        "thermal": ("thermal_left", "thermal_right"),
+    }
+    named = dataclasses.replace(seq, cameras=cams, stereo_pairs=pairs)
+    base = write_sequence(named, tmp_path)
+    assert sorted(os.listdir(base)) == [
+        "cam0", "cam1", "cam2", "cam3", "imu0", "msjax.json", "state_groundtruth_estimate0"
+    ]
+    back = read_sequence(tmp_path)
+    assert list(back.cameras) == list(cams) and dict(back.stereo_pairs) == pairs
+    for name, cam in cams.items():
+        assert back.cameras[name].name == name and back.cameras[name].modality == cam.modality
+        np.testing.assert_array_equal(back.cameras[name].images[2], cam.images[2])
 
 
 def test_groundtruth_8_columns_and_missing_fields(tmp_path, rng):
