@@ -1,6 +1,6 @@
 """msjax: multi-spectral visual-inertial odometry as pure, differentiable JAX functions."""
 
-from msjax import geometry
+from msjax import data, eval, filters, geometry
 
 __version__ = "0.1.0"
-__all__ = ["__version__", "geometry"]
+__all__ = ["__version__", "data", "eval", "filters", "geometry"]

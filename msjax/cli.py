@@ -4,6 +4,7 @@ Commands that exist today (`msjax --help` lists them):
 - `msjax info`: versions, devices and precision of the installed stack.
 - `msjax ransac`: the seeded PnP-RANSAC accuracy study on synthetic 3D-2D problems.
 - `msjax eval REF EST`: evo-compatible ATE / RPE / KITTI drift of two trajectory files.
+- `msjax simulate NAME --out DIR`: render a synthetic grid sequence into an EuRoC/ASL folder.
 
 `msjax run` (the full pipeline on the embedded synthetic sequence) arrives with the VIO
 pipeline; until then it is not listed rather than faked.
@@ -68,6 +69,59 @@ def _ransac(args: argparse.Namespace) -> int:
     return 0
 
 
+def _resolution(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"resolution must look like 640x480, got {text!r}"
+        ) from None
+    if w < 16 or h < 16:
+        raise argparse.ArgumentTypeError(f"resolution must be at least 16x16, got {text!r}")
+    return w, h
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    import os
+    import tempfile
+
+    from msjax.data import euroc, synthetic
+
+    if args.name not in synthetic.GRID:
+        raise SystemExit(
+            f"msjax simulate: unknown sequence {args.name!r}; valid names: "
+            + ", ".join(synthetic.GRID)
+        )
+    if args.duration is not None and args.duration <= 0:
+        raise SystemExit(f"msjax simulate: --duration must be > 0, got {args.duration}")
+    with tempfile.TemporaryDirectory() as scratch:
+        # Frames are rendered once into the cache (or a scratch cache), then copied out by the
+        # writer, so each 4-camera frame is rendered exactly once.
+        previous = os.environ.get("MSJAX_CACHE")
+        if args.no_cache:
+            os.environ["MSJAX_CACHE"] = scratch
+        try:
+            seq = synthetic.sequence(
+                args.name, seed=args.seed, duration=args.duration, resolution=args.resolution
+            )
+            synthetic.render_all(seq, progress=not args.quiet)
+            base = euroc.write_sequence(seq, args.out)
+        finally:
+            if args.no_cache:
+                if previous is None:
+                    os.environ.pop("MSJAX_CACHE", None)
+                else:
+                    os.environ["MSJAX_CACHE"] = previous
+    cams = ", ".join(f"{n} {c.resolution[0]}x{c.resolution[1]}" for n, c in seq.cameras.items())
+    n_frames = len(next(iter(seq.cameras.values())).timestamps)
+    imu = seq.imu.num_samples if seq.imu is not None else 0
+    print(f"wrote {seq.name} (seed {args.seed}) to {base}")
+    print(f"  {n_frames} frames of {cams}; {imu} IMU samples; ground truth at the IMU rate")
+    for modality, (t0, t1) in seq.metadata.get("interference", {}).items():  # type: ignore[attr-defined]
+        print(f"  {modality} interference from {t0:.1f} s to {t1:.1f} s")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="msjax",
@@ -101,6 +155,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed (0)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=_ransac)
+
+    p = sub.add_parser(
+        "simulate",
+        help="render a synthetic grid sequence into an EuRoC/ASL folder",
+        description="Renders one of the 32 synthetic sequences traj{1-4}-{none,visible,thermal,"
+        "both}-{empty,objects} (4 cameras, 200 Hz IMU, ground truth) and writes it as an "
+        "EuRoC/ASL folder (PNG images, csv, YAML) that other VIO tools can read.",
+    )
+    p.add_argument("name", help="sequence name, e.g. traj1-none-empty")
+    p.add_argument("--out", required=True, help="output folder (mav0/ is created inside)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (0)")
+    p.add_argument("--duration", type=float, default=None, help="seconds (preset's own)")
+    p.add_argument(
+        "--resolution", type=_resolution, default=None,
+        help="visible WxH (640x480); thermal scales with it",
+    )  # fmt: skip
+    p.add_argument("--no-cache", action="store_true", help="do not keep rendered frames cached")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_simulate)
 
     from msjax.eval import command as eval_command
 

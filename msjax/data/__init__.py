@@ -1,10 +1,11 @@
 """Data: sequences and trajectories, loaders and writers, and the synthetic multispectral world.
 
 Loaders (`euroc`, `kitti`, `tum`, `ms2`, `tno`) read files into the containers of `sequence`;
-malformed files raise `DataFormatError` naming the file and line.
+malformed files raise `DataFormatError` naming the file and line. `synthetic` is the thesis's
+multispectral data set as a deterministic simulator (`synthetic.GRID`, `synthetic.sequence`).
 """
 
-from msjax.data import euroc, kitti, ms2, tno, tum
+from msjax.data import euroc, kitti, ms2, render, scene, synthetic, tno, trajectories, tum
 from msjax.data._text import DataFormatError
 from msjax.data.sequence import (
     CameraStream,
@@ -26,6 +27,10 @@ __all__ = [
     "euroc",
     "kitti",
     "ms2",
+    "render",
+    "scene",
+    "synthetic",
     "tno",
+    "trajectories",
     "tum",
 ]

@@ -351,7 +351,7 @@ def _camera_yaml(stream: CameraStream) -> str:
     m = np.eye(4)
     m[:3, :3], m[:3, 3] = r, t
     dt = np.diff(np.asarray(stream.timestamps, dtype=np.float64))
-    rate = 1.0 / float(np.median(dt)) if dt.size else 0.0
+    rate = round(1.0 / float(np.median(dt)), 6) if dt.size else 0.0
     w, h = stream.resolution
     return (
         "%YAML:1.0\n"
@@ -430,7 +430,7 @@ def write_sequence(sequence: Sequence, root: PathLike) -> str:
             values.astype(np.float64),
         )
         dt = np.diff(np.asarray(imu.timestamps, dtype=np.float64))
-        rate = 1.0 / float(np.median(dt)) if dt.size else 0.0
+        rate = round(1.0 / float(np.median(dt)), 6) if dt.size else 0.0
         with open(os.path.join(base, "imu0", "sensor.yaml"), "w", encoding="utf-8") as f:
             f.write(
                 "%YAML:1.0\nsensor_type: imu\ncomment: msjax imu0\nT_BS:\n  cols: 4\n  rows: 4\n"
