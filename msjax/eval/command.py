@@ -54,7 +54,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "eval",
         help="ATE / RPE / KITTI drift of an estimated trajectory against a reference",
-        description=__doc__.split("\n\n", 1)[1] if __doc__ else None,
+        description=__doc__.split("\n\n", 2)[2] + "\nExit code 0, or 2 for bad input (a "
+        "missing or malformed file, no overlapping timestamps, no RPE pair)."
+        if __doc__
+        else None,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("ref", metavar="REF", help="reference (ground-truth) trajectory file")
