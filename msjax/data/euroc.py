@@ -242,15 +242,6 @@ def _read_frames(csv: str) -> tuple[np.ndarray, list[str]]:
     return seconds_from_ns(ns_arr), paths
 
 
-def _imread(path: str) -> np.ndarray:
-    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise DataFormatError(f"{path}: cannot be decoded as an image")
-    return image
-
-
-def _loader(paths: list[str]):
-    return lambda i: _imread(paths[i])
 
 
 def _find_groundtruth(base: str) -> str | None:
@@ -302,7 +293,7 @@ def read_sequence(root: PathLike, *, name: str | None = None) -> Sequence:
             resolution=info.resolution,
             body_from_camera=info.body_from_camera,
             timestamps=t,
-            images=LazyImages(_loader(paths), len(paths)),
+            images=LazyImages.from_files(paths),
             distortion=info.distortion,
         )
     imu = (

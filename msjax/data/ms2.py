@@ -26,29 +26,25 @@ Public names: `read_sequence`.
 """
 
 import os
-from collections.abc import Callable
 
-import cv2
 import numpy as np
 
 from msjax.data._text import DataFormatError, PathLike, error, numpy_pose, read_table
 from msjax.data.kitti import matrix_to_quaternion
-from msjax.data.sequence import CameraStream, GroundTruth, LazyImages, Sequence, Trajectory
+from msjax.data.sequence import (
+    CameraStream,
+    GroundTruth,
+    LazyImages,
+    Sequence,
+    Trajectory,
+    read_image,
+)
 from msjax.geometry import se3
 from msjax.geometry.camera import PinholeCamera
 
 _MODALITIES = (("rgb", "visible"), ("thr", "thermal"))
 
 
-def _imread(path: str) -> np.ndarray:
-    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise DataFormatError(f"{path}: cannot be decoded as an image")
-    return image
-
-
-def _loader(paths: list[str]) -> Callable[[int], np.ndarray]:
-    return lambda i: _imread(paths[i])
 
 
 def _pngs(folder: str) -> list[str]:
@@ -160,7 +156,7 @@ def read_sequence(root: PathLike, seq: str, *, rate_hz: float | None = None) -> 
             ("right", right_dir, f"K_{key}R", body_from_right),
         ):
             paths = [os.path.join(folder, f) for f in names]
-            h, w = _imread(paths[0]).shape[:2]
+            h, w = read_image(paths[0]).shape[:2]
             cam = f"{modality}_{side}"
             cameras[cam] = CameraStream(
                 name=cam,
@@ -169,7 +165,7 @@ def read_sequence(root: PathLike, seq: str, *, rate_hz: float | None = None) -> 
                 resolution=(int(w), int(h)),
                 body_from_camera=_pose(body_from_cam),
                 timestamps=t,
-                images=LazyImages(_loader(paths), n),
+                images=LazyImages.from_files(paths),
             )
         pairs[modality] = (f"{modality}_left", f"{modality}_right")
     odom = _read_odom(os.path.join(root, "odom", seq, "rgb"), first_names)

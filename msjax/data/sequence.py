@@ -136,6 +136,27 @@ class LazyImages:
     def __iter__(self):
         return (self[i] for i in range(self._length))
 
+    @classmethod
+    def from_files(cls, paths: list[str]) -> "LazyImages":
+        """Images read from `paths` on access, at their stored bit depth (`read_image`)."""
+        paths = list(paths)
+        return cls(lambda i: read_image(paths[i]), len(paths))
+
+
+def read_image(path: str) -> np.ndarray:
+    """An image file at its stored bit depth and channels (8- or 16-bit PNG, BMP, ...).
+
+    Raises `DataFormatError` naming the file if it is missing or cannot be decoded.
+    """
+    import cv2
+
+    from msjax.data._text import DataFormatError
+
+    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise DataFormatError(f"{path}: missing or cannot be decoded as an image")
+    return image
+
 
 @dataclasses.dataclass(frozen=True)
 class CameraStream:

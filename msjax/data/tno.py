@@ -15,13 +15,11 @@ Public names: `read_pairs`.
 
 import os
 import re
-from collections.abc import Callable
 
-import cv2
 import numpy as np
 
 from msjax.data._text import DataFormatError, PathLike, numpy_pose
-from msjax.data.sequence import CameraStream, LazyImages, Sequence
+from msjax.data.sequence import CameraStream, LazyImages, Sequence, read_image
 from msjax.geometry.camera import PinholeCamera
 
 
@@ -38,15 +36,6 @@ def _frames(folder: str, suffix: str) -> dict[int, str]:
     return out
 
 
-def _imread(path: str) -> np.ndarray:
-    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise DataFormatError(f"{path}: cannot be decoded as an image")
-    return image
-
-
-def _loader(paths: list[str]) -> Callable[[int], np.ndarray]:
-    return lambda i: _imread(paths[i])
 
 
 def read_pairs(root: PathLike, *, name: str | None = None) -> Sequence:
@@ -71,8 +60,8 @@ def read_pairs(root: PathLike, *, name: str | None = None) -> Sequence:
         only = sorted(set(vis) ^ set(thr))
         raise DataFormatError(f"{root}: frames without a partner in the other modality: {only}")
     numbers = sorted(vis)
-    shape = _imread(vis[numbers[0]]).shape[:2]
-    if _imread(thr[numbers[0]]).shape[:2] != shape:
+    shape = read_image(vis[numbers[0]]).shape[:2]
+    if read_image(thr[numbers[0]]).shape[:2] != shape:
         raise DataFormatError(f"{root}: visual and thermal images differ in size")
     h, w = shape
     camera = PinholeCamera(float(w), float(w), w / 2.0, h / 2.0)
@@ -88,7 +77,7 @@ def read_pairs(root: PathLike, *, name: str | None = None) -> Sequence:
             resolution=(w, h),
             body_from_camera=identity,
             timestamps=t,
-            images=LazyImages(_loader(paths), len(paths)),
+            images=LazyImages.from_files(paths),
         )
     return Sequence(
         name=name or os.path.basename(os.path.normpath(root)),
