@@ -54,3 +54,15 @@ def test_real_files(shared_data):
         read_tum(fx / "V102.txt")
     est = read_tum(fx / "V102.txt", duplicates="keep_first")
     assert est.num_poses == 807 - 4 and np.all(np.diff(est.timestamps) > 0)
+
+
+def test_real_euroc_original_groundtruth_gzipped(shared_data):
+    traj = read_tum(shared_data / "euroc_v101_stereo" / "groundtruth"
+                    / "V1_01_easy_original_tum.txt.gz")  # fmt: skip
+    # The folder's README: 28,712 rows at 200 Hz over 143.6 s.
+    assert traj.num_poses == 28712
+    duration = float(traj.timestamps[-1] - traj.timestamps[0])
+    assert abs(duration - 143.6) < 0.1
+    # Quaternions are stored as written (6 decimals; the file's worst row is 2.1e-5 off unit
+    # norm): readers do not renormalise, metrics and filters do.
+    np.testing.assert_allclose(np.linalg.norm(traj.quaternions, axis=1), 1.0, atol=5e-5)
