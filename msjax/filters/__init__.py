@@ -1,9 +1,10 @@
-"""Filters layer: navigation state and retraction, IMU model and simulation, strapdown INS.
+"""Filters layer: navigation state and retraction, IMU model and simulation, strapdown INS, ESKF.
 
 Imports only `msjax.geometry` (STYLE.md "Layout").
 """
 
-from msjax.filters import imu, ins, state
+from msjax.filters import eskf, imu, ins, measurements, preintegration, state
+from msjax.filters.eskf import FilterState, NoiseParams, RunInputs, RunOutputs, UpdateInfo
 from msjax.filters.imu import (
     ADIS16448,
     MTI_G_710,
@@ -15,6 +16,16 @@ from msjax.filters.imu import (
     simulate_measurements,
 )
 from msjax.filters.ins import METHODS, InsInfo, integrate, integrate_with_info
+from msjax.filters.measurements import (
+    AbsolutePose,
+    MeasurementModel,
+    Position,
+    RelativePose,
+    Velocity,
+    ZeroVelocity,
+    static_initialization,
+)
+from msjax.filters.preintegration import Preintegrated, bias_corrected, preintegrate
 from msjax.filters.state import (
     ERROR_DIM,
     GRAVITY,
@@ -29,19 +40,35 @@ from msjax.filters.state import (
 )
 
 __all__ = [
+    "Preintegrated",
+    "bias_corrected",
+    "preintegrate",
+    "preintegration",
     "ADIS16448",
     "ERROR_DIM",
     "GRAVITY",
     "METHODS",
     "MTI_G_710",
     "STATE_DIM",
+    "AbsolutePose",
+    "FilterState",
     "ImuMeasurements",
     "ImuNoise",
     "InsInfo",
     "Kinematics",
+    "MeasurementModel",
+    "NoiseParams",
     "NominalState",
+    "Position",
+    "RelativePose",
+    "RunInputs",
+    "RunOutputs",
+    "UpdateInfo",
+    "Velocity",
+    "ZeroVelocity",
     "boxminus",
     "boxplus",
+    "eskf",
     "from_datasheet",
     "from_pose",
     "from_vector",
@@ -51,7 +78,9 @@ __all__ = [
     "integrate",
     "integrate_with_info",
     "make_state",
+    "measurements",
     "simulate_measurements",
     "state",
+    "static_initialization",
     "to_vector",
 ]

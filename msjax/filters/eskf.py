@@ -1,0 +1,563 @@
+"""Error-state extended Kalman filter (ESKF) with one stochastic pose clone (DESIGN.md §5).
+
+Nominal state: `NominalState` (19 numbers, `msjax.filters.state`) plus a cloned pose
+`(p_c, q_c)`. Error state (24), right (local) rotation perturbations `q = q̂ ⊗ Exp(δθ)`:
+
+    δx = [δp (P 0:3), δv (V 3:6), δθ (TH 6:9), δa_b (AB 9:12), δw_b (WB 12:15), δg (G 15:18),
+          δp_c (CP 18:21), δθ_c (CTH 21:24)]
+
+The first 18 are those of `state.boxplus`; the clone is the pose at the last `clone` call, kept
+for relative-pose measurements (stochastic cloning, Roumeliotis & Burdick 2002).
+
+- `predict`: nominal by the Euler kinematics of `ins` (Solà 2017 §5.4.1, DESIGN.md §4);
+  `F_x = ∂/∂δx [f(x̂ ⊕ δx) ⊖ f(x̂)]` at `δx = 0` by `jax.jacfwd` (clone block identity);
+  `P <- F_x P F_xᵀ + F_i Q_i F_iᵀ` with the impulses of thesis eq. 44-47 / Solà eq. 262,
+  `V_i = σ_ãn² dt² I`, `Θ_i = σ_w̃n² dt² I`, `A_i = σ_aw² dt I`, `Ω_i = σ_ww² dt I`, where
+  `σ_ãn = σ_an / sqrt(dt)` is the per-sample standard deviation of the white-noise *density*
+  `σ_an` of `ImuNoise` (so `V_i = σ_an² dt I`, the discretisation of `imu.simulate_measurements`).
+- `update`: `H = ∂ h(x̂ ⊕ δx) / ∂δx` by `jax.jacfwd` of the model's residual, `S = H P Hᵀ + R`,
+  `K = P Hᵀ S⁻¹` by a Cholesky solve, Joseph form, inject `x <- x ⊕ δx̂`, reset
+  `P <- G P Gᵀ` with `G = blockdiag(I, I, I - [δθ/2]x, I, I, I, I, I - [δθ_c/2]x)`
+  (thesis eq. 51-53, Solà 2017 §6.2-6.3).
+- `run`: one `lax.scan` over IMU samples with masked measurement slots.
+
+Bad input (DESIGN.md §15): an IMU sample with a non-finite value, or a step with `dt <= 0` or
+non-finite, or a step whose result is not finite, leaves the filter unchanged (status bit 1).
+A measurement that is non-finite, whose covariance is not symmetric positive definite, whose
+innovation covariance fails its Cholesky factorisation or whose update is not finite leaves the
+filter unchanged (status bit 4); one whose NIS exceeds the gate likewise (status bit 2). So the
+filter state stays finite whenever the initial state is.
+"""
+
+from typing import NamedTuple, Protocol
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from msjax.filters.imu import ImuNoise
+from msjax.filters.state import ERROR_DIM, NominalState, boxminus, boxplus
+from msjax.geometry import quaternion, so3
+
+P = slice(0, 3)
+V = slice(3, 6)
+TH = slice(6, 9)
+AB = slice(9, 12)
+WB = slice(12, 15)
+G = slice(15, 18)
+CP = slice(18, 21)
+CTH = slice(21, 24)
+DIM = 24
+"""Size of the ESKF error state: the 18 of `state.boxplus` plus the clone (δp_c, δθ_c)."""
+
+IMU_SKIPPED = 1
+"""Status bit: the IMU sample or its `dt` was unusable, the prediction was skipped."""
+GATED = 2
+"""Status bit: the measurement's NIS exceeded the gate, the update was skipped."""
+UNUSABLE = 4
+"""Status bit: the measurement (or its covariance, or the update) was non-finite / not PD."""
+
+
+class NoiseParams(NamedTuple):
+    """IMU noise densities as natural logs (differentiable filter parameters, DESIGN.md §12).
+
+    Attributes:
+        log_accel_noise: `ln σ_an` (σ_an in m/s²/√Hz).
+        log_gyro_noise: `ln σ_wn` (rad/s/√Hz).
+        log_accel_walk: `ln σ_aw` (m/s³/√Hz).
+        log_gyro_walk: `ln σ_ww` (rad/s²/√Hz).
+    """
+
+    log_accel_noise: Float[ArrayLike, ""]
+    log_gyro_noise: Float[ArrayLike, ""]
+    log_accel_walk: Float[ArrayLike, ""]
+    log_gyro_walk: Float[ArrayLike, ""]
+
+    @classmethod
+    def from_imu_noise(cls, noise: ImuNoise) -> "NoiseParams":
+        """The logs of an `ImuNoise`'s four densities (a zero density gives `-inf`, exp -> 0)."""
+        return cls(*(jnp.log(jnp.asarray(x, dtype=jnp.result_type(float))) for x in noise))
+
+    def to_imu_noise(self) -> ImuNoise:
+        """The densities `exp(log σ)` as an `ImuNoise` of arrays."""
+        return ImuNoise(*(jnp.exp(jnp.asarray(x)) for x in self))
+
+
+class FilterState(NamedTuple):
+    """ESKF state: nominal navigation state, cloned pose, error covariance.
+
+    Attributes:
+        nominal: unbatched `NominalState`.
+        clone_position: (3,) `p_c`, world frame (m).
+        clone_quaternion: (4,) `q_c` = `q_wb` at the clone time.
+        covariance: (24, 24) covariance of the error state (module docstring for the order).
+    """
+
+    nominal: NominalState
+    clone_position: Float[Array, "3"]
+    clone_quaternion: Float[Array, "4"]
+    covariance: Float[Array, "24 24"]
+
+
+class UpdateInfo(NamedTuple):
+    """What one `update` did.
+
+    Attributes:
+        nis: () normalised innovation squared `yᵀ S⁻¹ y` (0 when the measurement was unusable).
+        accepted: () bool, whether the update changed the state.
+        innovation: (dim,) `y = z ⊖ h(x̂)` (0 when unusable).
+    """
+
+    nis: Float[Array, ""]
+    accepted: Bool[Array, ""]
+    innovation: Float[Array, " dim"]
+
+
+class Model(Protocol):
+    """What `update` needs of a measurement model (see `msjax.filters.measurements`)."""
+
+    dim: int
+
+    def predict(self, fs: FilterState) -> Array: ...
+
+    def residual(self, z: Array, prediction: Array) -> Array: ...
+
+
+class RunInputs(NamedTuple):
+    """Per-IMU-sample inputs of `run` (n steps, measurement slots of size m).
+
+    Attributes:
+        dt: (n,) step lengths (s); step k propagates sample k over `dt[k]`.
+        gyro: (n, 3) measured body rate `w_m` (rad/s).
+        accel: (n, 3) measured specific force `a_m`, body frame (m/s²).
+        z: (n, m) measurement after step k's prediction (ignored where `has_measurement` is off).
+        z_cov: (n, m, m) its noise covariance R (units of z squared).
+        has_measurement: (n,) bool, whether slot k holds a measurement.
+        clone_after: (n,) bool, whether to clone the pose at the end of step k.
+    """
+
+    dt: Float[Array, " n"]
+    gyro: Float[Array, "n 3"]
+    accel: Float[Array, "n 3"]
+    z: Float[Array, "n m"]
+    z_cov: Float[Array, "n m m"]
+    has_measurement: Bool[Array, " n"]
+    clone_after: Bool[Array, " n"]
+
+
+class RunOutputs(NamedTuple):
+    """Per-step results of `run`.
+
+    Attributes:
+        states: `NominalState` with a leading (n,) axis, the estimate after step k.
+        covariance_diag: (n, 24) diagonal of P after step k.
+        pose_covariance: (n, 6, 6) covariance of `[δp, δθ]` after step k.
+        nis: (n,) NIS of step k's measurement (0 if none or unusable).
+        accepted: (n,) bool, whether step k's measurement was used.
+        innovations: (n, m) innovation of step k (0 if none or unusable).
+        status: (n,) int32 bit flags `IMU_SKIPPED | GATED | UNUSABLE`.
+        final: the `FilterState` after the last step.
+    """
+
+    states: NominalState
+    covariance_diag: Float[Array, "n 24"]
+    pose_covariance: Float[Array, "n 6 6"]
+    nis: Float[Array, " n"]
+    accepted: Bool[Array, " n"]
+    innovations: Float[Array, "n m"]
+    status: Int[Array, " n"]
+    final: FilterState
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _symmetrize(p: Array) -> Array:
+    return 0.5 * (p + p.T)
+
+
+def _all_finite(tree) -> Array:
+    leaves = jax.tree_util.tree_leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
+def _select(ok: Array, new, old):
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
+
+
+def _clone_map(dtype) -> Array:
+    """(24, 24) J with `δx' = J δx`: identity, except the clone rows copy (δp, δθ)."""
+    j = jnp.eye(DIM, dtype=dtype)
+    j = j.at[CP].set(jnp.eye(DIM, dtype=dtype)[P])
+    return j.at[CTH].set(jnp.eye(DIM, dtype=dtype)[TH])
+
+
+def inject(fs: FilterState, dx: Float[ArrayLike, "24"]) -> FilterState:
+    """Retraction `fs ⊕ δx` on the nominal state and the clone (covariance unchanged).
+
+    Args:
+        fs: filter state.
+        dx: (24,) error vector (module docstring), rotations as right perturbations.
+
+    Returns:
+        The perturbed state: `state.boxplus` on the first 18, `p_c + δp_c`,
+        `q_c ⊗ Exp(δθ_c)` (renormalised). Solà 2017 §6.2 (eq. 282-283).
+    """
+    d = jnp.asarray(dx)
+    if d.shape != (DIM,):
+        raise ValueError(f"dx must have shape ({DIM},), got {tuple(d.shape)}")
+    qc = quaternion.normalize(quaternion.multiply(fs.clone_quaternion, quaternion.exp(d[CTH])))
+    return FilterState(boxplus(fs.nominal, d[:ERROR_DIM]), fs.clone_position + d[CP], qc,
+                       fs.covariance)
+
+
+def analytic_reset_jacobian(dtheta: Float[ArrayLike, "3"]) -> Float[Array, "3 3"]:
+    """Rotation block `I - [δθ/2]x` of the ESKF reset Jacobian G (Solà 2017 eq. 287).
+
+    Args:
+        dtheta: (3,) injected rotation error δθ̂ (rad).
+
+    Returns:
+        (3, 3) `∂δθ⁺/∂δθ`, the first-order form of the exact `J_r(δθ̂)` of the reset
+        `δθ⁺ = Log(Exp(δθ̂)ᵀ Exp(δθ))` (they differ by O(|δθ̂|²)).
+    """
+    d = jnp.asarray(dtheta)
+    return jnp.eye(3, dtype=d.dtype) - so3.hat(0.5 * d)
+
+
+def reset_jacobian(dx: Float[ArrayLike, "24"]) -> Float[Array, "24 24"]:
+    """The ESKF reset Jacobian `G = blockdiag(I, I, I - [δθ/2]x, I, I, I, I, I - [δθ_c/2]x)`.
+
+    Args:
+        dx: (24,) the injected error `δx̂` (only its δθ and δθ_c matter).
+
+    Returns:
+        (24, 24) G (Solà 2017 eq. 287, extended to the clone's rotation).
+    """
+    d = jnp.asarray(dx)
+    g = jnp.eye(DIM, dtype=d.dtype)
+    g = g.at[TH, TH].set(analytic_reset_jacobian(d[TH]))
+    return g.at[CTH, CTH].set(analytic_reset_jacobian(d[CTH]))
+
+
+def reset(covariance: Float[ArrayLike, "24 24"], dx: Float[ArrayLike, "24"]) -> Array:
+    """ESKF reset `P <- G P Gᵀ` after injecting `δx̂` (Solà 2017 §6.3, eq. 285-287).
+
+    Args:
+        covariance: (24, 24) P after the Joseph update.
+        dx: (24,) the injected error; its δθ and δθ_c give the two rotation blocks of G.
+
+    Returns:
+        (24, 24) the symmetrised reset covariance.
+    """
+    p = jnp.asarray(covariance)
+    g = reset_jacobian(jnp.asarray(dx, p.dtype))
+    return _symmetrize(g @ p @ g.T)
+
+
+# --------------------------------------------------------------------------- construction
+
+
+def initial_state(
+    nominal: NominalState, sigmas: Float[ArrayLike, "18"]
+) -> FilterState:
+    """A `FilterState` at `nominal` with diagonal covariance, the clone at the current pose.
+
+    Args:
+        nominal: unbatched nominal state.
+        sigmas: (18,) standard deviations of `[δp, δv, δθ, δa_b, δw_b, δg]` (SI units).
+
+    Returns:
+        The state; the clone equals the pose and its covariance rows/columns copy those of
+        (δp, δθ) (fully correlated, as after `clone`).
+    """
+    s = jnp.asarray(sigmas)
+    if s.shape != (ERROR_DIM,):
+        raise ValueError(f"sigmas must have shape ({ERROR_DIM},), got {tuple(s.shape)}")
+    dtype = jnp.result_type(nominal.position, s)
+    nominal = NominalState(*(jnp.asarray(f, dtype) for f in nominal))
+    p = jnp.zeros((DIM, DIM), dtype).at[:ERROR_DIM, :ERROR_DIM].set(jnp.diag(s.astype(dtype) ** 2))
+    fs = FilterState(nominal, nominal.position, nominal.quaternion, p)
+    return clone(fs)
+
+
+def clone(fs: FilterState) -> FilterState:
+    """Stochastic cloning: clone <- current pose, P's clone rows/cols <- those of (δp, δθ).
+
+    `P <- J P Jᵀ` with J the identity whose clone rows select (δp, δθ) (Roumeliotis &
+    Burdick 2002, eq. 12).
+    """
+    j = _clone_map(fs.covariance.dtype)
+    return FilterState(fs.nominal, fs.nominal.position, fs.nominal.quaternion,
+                       _symmetrize(j @ fs.covariance @ j.T))
+
+
+# --------------------------------------------------------------------------- predict
+
+
+def _propagate(x: NominalState, gyro: Array, accel: Array, dt: Array) -> NominalState:
+    """Euler nominal kinematics, the same expressions as `ins`'s `"euler"` step (DESIGN.md §4)."""
+    a_w = quaternion.rotate(x.quaternion, accel - x.accel_bias) + x.gravity
+    return x._replace(
+        position=x.position + x.velocity * dt + 0.5 * a_w * dt * dt,
+        velocity=x.velocity + a_w * dt,
+        quaternion=quaternion.integrate(x.quaternion, gyro - x.gyro_bias, dt),
+    )
+
+
+def transition_jacobian(
+    nominal: NominalState, gyro: Float[ArrayLike, "3"], accel: Float[ArrayLike, "3"],
+    dt: Float[ArrayLike, ""],
+) -> Float[Array, "18 18"]:
+    """`F_x = ∂/∂δx [f(x̂ ⊕ δx) ⊖ f(x̂)]` at δx = 0 by `jax.jacfwd` (DESIGN.md §5).
+
+    Args:
+        nominal: unbatched nominal state x̂.
+        gyro: (3,) `w_m` (rad/s); accel: (3,) `a_m` (m/s²); dt: step (s).
+
+    Returns:
+        (18, 18) Jacobian of the Euler step in the error coordinates of `state.boxplus`.
+    """
+    gyro, accel, dt = jnp.asarray(gyro), jnp.asarray(accel), jnp.asarray(dt)
+    x1 = _propagate(nominal, gyro, accel, dt)
+
+    def f(dx):
+        return boxminus(_propagate(boxplus(nominal, dx), gyro, accel, dt), x1)
+
+    return jax.jacfwd(f)(jnp.zeros((ERROR_DIM,), nominal.position.dtype))
+
+
+def analytic_transition_jacobian(
+    nominal: NominalState, gyro: Float[ArrayLike, "3"], accel: Float[ArrayLike, "3"],
+    dt: Float[ArrayLike, ""],
+) -> Float[Array, "18 18"]:
+    """Closed-form `F_x` of the Euler step (Solà 2017 eq. 269, θ-θ block as DESIGN.md §16).
+
+    With `R = R(q̂)`, `a = a_m - a_b`, `w = w_m - w_b`:
+    `δp' = δp + δv dt - ½ R[a]x δθ dt² - ½ R δa_b dt² + ½ δg dt²`,
+    `δv' = δv - R[a]x δθ dt - R δa_b dt + δg dt`,
+    `δθ' = R{w dt}ᵀ δθ - J_r(w dt) δw_b dt`, biases and gravity unchanged.
+    The ½ dt² terms and `J_r` (Solà writes `I`) make this the exact Jacobian of the discrete
+    nominal step of `ins` (position uses the ½ a dt² term), so it equals the autodiff one.
+    """
+    gyro, accel, dt = jnp.asarray(gyro), jnp.asarray(accel), jnp.asarray(dt)
+    dtype = nominal.position.dtype
+    r = quaternion.to_matrix(nominal.quaternion)
+    a = accel - nominal.accel_bias
+    w = (gyro - nominal.gyro_bias) * dt
+    eye = jnp.eye(3, dtype=dtype)
+    ra = r @ so3.hat(a)
+    f = jnp.eye(ERROR_DIM, dtype=dtype)
+    f = f.at[P, V].set(eye * dt)
+    f = f.at[P, TH].set(-0.5 * ra * dt * dt)
+    f = f.at[P, AB].set(-0.5 * r * dt * dt)
+    f = f.at[P, G].set(0.5 * eye * dt * dt)
+    f = f.at[V, TH].set(-ra * dt)
+    f = f.at[V, AB].set(-r * dt)
+    f = f.at[V, G].set(eye * dt)
+    f = f.at[TH, TH].set(so3.exp(w).T)
+    return f.at[TH, WB].set(-so3.right_jacobian(w) * dt)
+
+
+def process_noise(params: NoiseParams, dt: Float[ArrayLike, ""], dtype) -> Float[Array, "24 24"]:
+    """`F_i Q_i F_iᵀ` (24, 24) for one step (thesis eq. 44-47, Solà 2017 eq. 262; docstring).
+
+    Blocks: δv `σ_an² dt`, δθ `σ_wn² dt`, δa_b `σ_aw² dt`, δw_b `σ_ww² dt` (σ densities).
+    """
+    dt = jnp.asarray(dt, dtype)
+    var = [jnp.exp(2.0 * jnp.asarray(x, dtype)) * dt for x in params]
+    diag = jnp.concatenate(
+        [jnp.zeros((3,), dtype)]
+        + [jnp.broadcast_to(v, (3,)) for v in var]
+        + [jnp.zeros((9,), dtype)]
+    )
+    return jnp.diag(diag)
+
+
+def _predict(fs: FilterState, gyro: Array, accel: Array, dt: Array, params: NoiseParams):
+    """`predict` and whether it was applied."""
+    dtype = fs.covariance.dtype
+    gyro, accel, dt = (jnp.asarray(a, dtype) for a in (gyro, accel, dt))
+    ok = jnp.all(jnp.isfinite(gyro)) & jnp.all(jnp.isfinite(accel)) & jnp.isfinite(dt) & (dt > 0)
+    # Sanitised inputs keep the unused branch finite (so gradients through `where` stay finite).
+    gyro = jnp.where(ok, gyro, 0.0)
+    accel = jnp.where(ok, accel, 0.0)
+    dt = jnp.where(ok, dt, 0.0)
+    nominal = _propagate(fs.nominal, gyro, accel, dt)
+    fx = jnp.eye(DIM, dtype=dtype).at[:ERROR_DIM, :ERROR_DIM].set(
+        transition_jacobian(fs.nominal, gyro, accel, dt)
+    )
+    cov = _symmetrize(fx @ fs.covariance @ fx.T + process_noise(params, dt, dtype))
+    new = FilterState(nominal, fs.clone_position, fs.clone_quaternion, cov)
+    ok = ok & _all_finite(new)
+    return _select(ok, new, fs), ok
+
+
+def predict(
+    fs: FilterState, gyro: Float[ArrayLike, "3"], accel: Float[ArrayLike, "3"],
+    dt: Float[ArrayLike, ""], params: NoiseParams,
+) -> FilterState:
+    """One ESKF prediction over one IMU sample (DESIGN.md §5, Solà 2017 §5.4-5.5).
+
+    Args:
+        fs: filter state at `t_k`.
+        gyro: (3,) `w_m` (rad/s); accel: (3,) `a_m` (m/s²), body frame, held over the step.
+        dt: step length (s).
+        params: `NoiseParams` (log densities).
+
+    Returns:
+        The state at `t_k + dt`: Euler nominal, `P <- F_x P F_xᵀ + Q` (symmetrised), clone
+        unchanged. Unchanged if `dt <= 0`, an input is not finite, or the result is not finite.
+    """
+    return _predict(fs, jnp.asarray(gyro), jnp.asarray(accel), jnp.asarray(dt), params)[0]
+
+
+# --------------------------------------------------------------------------- update
+
+
+def measurement_jacobian(model: Model, fs: FilterState, z: Float[ArrayLike, " m"]):
+    """Innovation `y = z ⊖ h(x̂)` and `H = ∂h(x̂ ⊕ δx)/∂δx` (dim, 24) by `jax.jacfwd`.
+
+    `H = -∂/∂δx [z ⊖ h(x̂ ⊕ δx)]` at δx = 0, so that `y ≈ H δx + noise` (DESIGN.md §5).
+    """
+    z = jnp.asarray(z, fs.covariance.dtype)
+
+    def r(dx):
+        return model.residual(z, model.predict(inject(fs, dx)))
+
+    zero = jnp.zeros((DIM,), fs.covariance.dtype)
+    return r(zero), -jax.jacfwd(r)(zero)
+
+
+def _update(fs: FilterState, model: Model, z, noise_cov, gate, enabled):
+    """`update`, plus the status bits (`GATED`, `UNUSABLE`) it would set."""
+    dtype = fs.covariance.dtype
+    m = model.dim
+    z = jnp.asarray(z, dtype)
+    r = jnp.asarray(noise_cov, dtype)
+    if z.shape != (m,) or r.shape != (m, m):
+        raise ValueError(
+            f"{type(model).__name__} needs z ({m},) and noise_cov ({m}, {m}), got "
+            f"{tuple(z.shape)} and {tuple(r.shape)}"
+        )
+    eye_m = jnp.eye(m, dtype=dtype)
+    z_ok = jnp.all(jnp.isfinite(z))
+    r = _symmetrize(jnp.where(jnp.isfinite(r), r, 0.0))
+    r_chol = jnp.linalg.cholesky(r)
+    r_ok = jnp.all(jnp.isfinite(noise_cov)) & jnp.all(jnp.isfinite(r_chol))
+    z = jnp.where(z_ok, z, 0.0)
+    r = jnp.where(r_ok, r, eye_m)
+    p = fs.covariance
+    y, h = measurement_jacobian(model, fs, z)
+    s = _symmetrize(h @ p @ h.T + r)
+    chol = jnp.linalg.cholesky(s)
+    s_ok = jnp.all(jnp.isfinite(chol)) & jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(h))
+    chol = jnp.where(s_ok, chol, eye_m)
+    y = jnp.where(s_ok, y, 0.0)
+    h = jnp.where(s_ok, h, 0.0)
+    white = jax.scipy.linalg.solve_triangular(chol, y, lower=True)
+    nis = jnp.sum(white * white)
+    # Kᵀ = S⁻¹ H P: a Cholesky solve, never an inverse (STYLE.md).
+    k = jax.scipy.linalg.cho_solve((chol, True), h @ p).T
+    dx = k @ y
+    a = jnp.eye(DIM, dtype=dtype) - k @ h
+    p_joseph = a @ p @ a.T + k @ r @ k.T
+    new = inject(fs, dx)._replace(covariance=reset(p_joseph, dx))
+    usable = enabled & z_ok & r_ok & s_ok & _all_finite(new) & jnp.isfinite(nis)
+    gated = usable & (False if gate is None else nis > gate)
+    accepted = usable & ~gated
+    code = jnp.where(enabled & ~usable, UNUSABLE, 0) | jnp.where(gated, GATED, 0)
+    info = UpdateInfo(
+        nis=jnp.where(usable, nis, 0.0),
+        accepted=accepted,
+        innovation=jnp.where(usable, y, 0.0),
+    )
+    return _select(accepted, new, fs), info, code.astype(jnp.int32)
+
+
+def update(
+    fs: FilterState, model: Model, z: Float[ArrayLike, " m"], noise_cov: Float[ArrayLike, "m m"],
+    *, gate: float | Float[ArrayLike, ""] | None = None,
+) -> tuple[FilterState, UpdateInfo]:
+    """One ESKF measurement update with chi-square gating (thesis eq. 51-53, Solà 2017 §6).
+
+    Args:
+        fs: filter state.
+        model: a measurement model (`msjax.filters.measurements`) with `dim` m.
+        z: (m,) measurement, in the model's format.
+        noise_cov: (m, m) its noise covariance R (in the tangent of `model.residual`).
+        gate: chi-square threshold on the NIS (e.g. `chi2_ppf(0.999, m)`); None: no gating.
+
+    Returns:
+        The updated state (Joseph form, injection, reset, symmetrised) and `UpdateInfo`. The
+        state is unchanged (`accepted` False) if the NIS exceeds `gate`, or z or R is not
+        finite, R is not positive definite, S fails its Cholesky factorisation, or the result
+        is not finite.
+    """
+    new, info, _ = _update(fs, model, z, noise_cov, gate, jnp.asarray(True))
+    return new, info
+
+
+# --------------------------------------------------------------------------- run
+
+
+def run(
+    params: NoiseParams, inputs: RunInputs, initial: FilterState, *, model: Model,
+    gate: float | Float[ArrayLike, ""] | None = None,
+) -> RunOutputs:
+    """The ESKF over n IMU samples as one `lax.scan` (DESIGN.md §5).
+
+    Step k: `predict` with sample k over `dt[k]`; then, if `has_measurement[k]`, `update` with
+    `z[k]`, `z_cov[k]` (and `gate`); then, if `clone_after[k]`, `clone`.
+
+    Args:
+        params: `NoiseParams` (differentiable).
+        inputs: `RunInputs` (n steps, measurement size m = `model.dim`).
+        initial: `FilterState` before step 0.
+        model: measurement model (a pytree; its static fields are static under jit).
+        gate: chi-square NIS threshold or None.
+
+    Returns:
+        `RunOutputs`. Pure, jit-able, `vmap`-able over params / inputs / initial, and
+        differentiable w.r.t. `params` (and the inputs).
+    """
+    n = inputs.dt.shape[0]
+    for name, arr, shape in (
+        ("gyro", inputs.gyro, (n, 3)), ("accel", inputs.accel, (n, 3)),
+        ("z", inputs.z, (n, model.dim)), ("z_cov", inputs.z_cov, (n, model.dim, model.dim)),
+        ("has_measurement", inputs.has_measurement, (n,)),
+        ("clone_after", inputs.clone_after, (n,)),
+    ):
+        if jnp.shape(arr) != shape:
+            raise ValueError(f"inputs.{name} must have shape {shape}, got {jnp.shape(arr)}")
+    pose_index = jnp.concatenate([jnp.arange(0, 3), jnp.arange(6, 9)])
+
+    def body(fs: FilterState, step):
+        dt, gyro, accel, z, z_cov, has, do_clone = step
+        fs, imu_ok = _predict(fs, gyro, accel, dt, params)
+        has = jnp.asarray(has, bool)
+
+        def skip(fs):
+            none = UpdateInfo(
+                nis=jnp.zeros((), fs.covariance.dtype),
+                accepted=jnp.zeros((), bool),
+                innovation=jnp.zeros((model.dim,), fs.covariance.dtype),
+            )
+            return fs, none, jnp.zeros((), jnp.int32)
+
+        # Most IMU steps carry no measurement: `cond` skips the update's work there (under
+        # `vmap` with a batched predicate it becomes a select, as before).
+        fs, info, code = lax.cond(
+            has, lambda fs: _update(fs, model, z, z_cov, gate, has), skip, fs
+        )
+        fs = lax.cond(jnp.asarray(do_clone, bool), clone, lambda fs: fs, fs)
+        status = code | jnp.where(imu_ok, 0, IMU_SKIPPED).astype(jnp.int32)
+        p = fs.covariance
+        out = (fs.nominal, jnp.diagonal(p), p[pose_index][:, pose_index], info.nis,
+               info.accepted, info.innovation, status)
+        return fs, out
+
+    final, outs = lax.scan(body, initial, tuple(inputs), length=n)
+    states, diag, pose_cov, nis, accepted, innovations, status = outs
+    return RunOutputs(states, diag, pose_cov, nis, accepted, innovations, status, final)
