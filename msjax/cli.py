@@ -5,6 +5,7 @@ Commands that exist today (`msjax --help` lists them):
 - `msjax ransac`: the seeded PnP-RANSAC accuracy study on synthetic 3D-2D problems.
 - `msjax eval REF EST`: evo-compatible ATE / RPE / KITTI drift of two trajectory files.
 - `msjax simulate NAME --out DIR`: render a synthetic grid sequence into an EuRoC/ASL folder.
+- `msjax montecarlo`: ESKF drift and consistency over many simulated runs in one `vmap`.
 
 `msjax run` (the full pipeline on the embedded synthetic sequence) arrives with the VIO
 pipeline; until then it is not listed rather than faked.
@@ -175,9 +176,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_simulate)
 
+    from msjax import montecarlo
     from msjax.eval import command as eval_command
 
     eval_command.add_parser(sub)
+    montecarlo.add_parser(sub)
     return parser
 
 

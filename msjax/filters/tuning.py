@@ -1,0 +1,202 @@
+"""Differentiable ESKF noise tuning: fit `eskf.NoiseParams` by gradient through the filter (§12).
+
+Two losses over a batch of runs `(inputs, initial, truth_positions)` (leading run axis):
+
+- `"nll"`: the negative log-likelihood of the innovations of the accepted updates
+  (the prediction-error decomposition, e.g. Särkkä 2013 §12.3.1, Abbeel et al. 2005),
+  `L = Σ_k 0.5 (νₖᵀ Sₖ⁻¹ νₖ + log det Sₖ)` per run, averaged over runs and divided by the number
+  of updates. `eskf.run` returns the NIS but not S, so this is its own `lax.scan` over the same
+  public steps (`eskf.predict`, `eskf.measurement_jacobian`, `eskf.update`, `eskf.clone`) that
+  forms `S = H P Hᵀ + R` before each update (Cholesky; `log det S = 2 Σ log diag L`).
+- `"trajectory"`: the mean squared position error of `eskf.run`'s estimates against ground
+  truth (m²).
+
+`fit` runs Adam (optax) on the log densities for a fixed number of steps as one jitted
+`lax.scan` (one compilation). Identifiability: the white-noise densities set the short-term
+growth of the predicted covariance between measurements and so the spread of the innovations;
+they are identifiable whenever that growth is comparable with the measurement noise R. The
+bias random walks act through the bias drift over the run length and are practically
+unidentifiable from runs of seconds; they are fitted too but should not be trusted.
+"""
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from jax import lax
+from jaxtyping import Array, Float
+
+from msjax.filters import eskf
+from msjax.filters.measurements import RelativePose
+
+LOSSES = ("nll", "trajectory")
+
+
+class Batch(NamedTuple):
+    """Training or held-out runs.
+
+    Attributes:
+        inputs: `eskf.RunInputs` with a leading (runs,) axis.
+        initial: `eskf.FilterState` with a leading (runs,) axis.
+        positions: (runs, n, 3) or (n, 3) true position after each step (m).
+    """
+
+    inputs: eskf.RunInputs
+    initial: eskf.FilterState
+    positions: Float[Array, "*runs n 3"]
+
+
+class FitHistory(NamedTuple):
+    """Per Adam step: `loss` (steps,) before the step and `params` (steps, 4) log densities."""
+
+    loss: Float[Array, " steps"]
+    params: Float[Array, "steps 4"]
+
+
+def as_batch(data: Any) -> Batch:
+    """A `Batch` from `(inputs, initial, truth)` or a list of such triples (stacked).
+
+    `truth` is a (n, 3) / (runs, n, 3) position array or anything with a `positions` field
+    (e.g. `msjax.montecarlo.Truth`). Raises `ValueError` on an empty list or bad shapes.
+    """
+    if isinstance(data, list):
+        if not data:
+            raise ValueError("training / held-out data is an empty list")
+        triples = [as_batch(d) for d in data]
+        return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *triples)
+    if not isinstance(data, tuple | Batch) or len(data) != 3:
+        raise ValueError("data must be (inputs, initial, truth) or a list of such triples")
+    inputs, initial, truth = data
+    positions = jnp.asarray(getattr(truth, "positions", truth))
+    if inputs.dt.ndim == 1:  # one unbatched run
+        inputs, initial = jax.tree.map(lambda x: jnp.asarray(x)[None], (inputs, initial))
+    runs, n = inputs.dt.shape
+    if positions.shape == (n, 3):
+        positions = jnp.broadcast_to(positions, (runs, n, 3))
+    if positions.shape != (runs, n, 3):
+        raise ValueError(f"truth positions must be ({n}, 3) or ({runs}, {n}, 3), got "
+                         f"{positions.shape}")  # fmt: skip
+    return Batch(inputs, initial, positions)
+
+
+def _run_nll(params: eskf.NoiseParams, inputs: eskf.RunInputs, initial: eskf.FilterState,
+             model) -> tuple[Array, Array]:  # fmt: skip
+    """(sum of 0.5 (νᵀS⁻¹ν + log det S) over accepted updates, number of them) for one run."""
+
+    def body(carry, step):
+        fs, total, count = carry
+        dt, gyro, accel, z, z_cov, has, do_clone = step
+        fs = eskf.predict(fs, gyro, accel, dt, params)
+        y, h = eskf.measurement_jacobian(model, fs, z)
+        s = h @ fs.covariance @ h.T + z_cov
+        s = 0.5 * (s + s.T)
+        chol = jnp.linalg.cholesky(s)
+        ok = jnp.all(jnp.isfinite(chol)) & jnp.all(jnp.isfinite(y))
+        chol = jnp.where(ok, chol, jnp.eye(model.dim, dtype=s.dtype))
+        white = jax.scipy.linalg.solve_triangular(chol, jnp.where(ok, y, 0.0), lower=True)
+        term = 0.5 * jnp.sum(white * white) + jnp.sum(jnp.log(jnp.diagonal(chol)))
+        new, info = eskf.update(fs, model, z, z_cov)
+        use = jnp.asarray(has, bool) & info.accepted & ok
+        fs = jax.tree.map(lambda a, b: jnp.where(use, a, b), new, fs)
+        cloned = eskf.clone(fs)
+        fs = jax.tree.map(lambda a, b: jnp.where(jnp.asarray(do_clone, bool), a, b), cloned, fs)
+        total = total + jnp.where(use, term, 0.0)
+        return (fs, total, count + use.astype(total.dtype)), None
+
+    zero = jnp.zeros((), initial.covariance.dtype)
+    (_, total, count), _ = lax.scan(body, (initial, zero, zero), tuple(inputs))
+    return total, count
+
+
+def nll_loss(params: eskf.NoiseParams, batch: Batch, *, model=None) -> Float[Array, ""]:
+    """Innovation negative log-likelihood per update, averaged over the batch (module doc).
+
+    Args:
+        params: filter noise parameters (log densities).
+        batch: `Batch` of runs.
+        model: the measurement model of `batch.inputs.z` (default `RelativePose()`).
+
+    Returns:
+        () `Σ_runs Σ_k 0.5 (νᵀS⁻¹ν + log det S) / Σ_runs (number of accepted updates)`.
+    """
+    model = RelativePose() if model is None else model
+    total, count = jax.vmap(_run_nll, in_axes=(None, 0, 0, None))(
+        params, batch.inputs, batch.initial, model
+    )
+    return jnp.sum(total) / jnp.maximum(jnp.sum(count), 1.0)
+
+
+def trajectory_loss(params: eskf.NoiseParams, batch: Batch, *, model=None) -> Float[Array, ""]:
+    """Mean squared position error (m²) of `eskf.run` over all steps and runs of `batch`."""
+    model = RelativePose() if model is None else model
+    out = jax.vmap(lambda i, f: eskf.run(params, i, f, model=model))(batch.inputs, batch.initial)
+    err = out.states.position - batch.positions
+    return jnp.mean(jnp.sum(err * err, axis=-1))
+
+
+def _loss_fn(loss: str):
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    return nll_loss if loss == "nll" else trajectory_loss
+
+
+def _vector(params: eskf.NoiseParams) -> Array:
+    return jnp.stack([jnp.asarray(p) for p in params])
+
+
+def fit(
+    params0: eskf.NoiseParams,
+    training: Any,
+    *,
+    loss: str = "nll",
+    steps: int = 100,
+    learning_rate: float | optax.Schedule = 0.05,
+    model=None,
+) -> tuple[eskf.NoiseParams, FitHistory]:
+    """Fit the filter's noise parameters by Adam on a loss through the ESKF (DESIGN.md §12).
+
+    Args:
+        params0: initial `NoiseParams` (log densities).
+        training: `(inputs, initial, truth)` batch or a list of them (`as_batch`).
+        loss: `"nll"` (innovation likelihood) or `"trajectory"` (position MSE), module doc.
+        steps: number of Adam steps (>= 1), run as one jitted `lax.scan`.
+        learning_rate: Adam step size in log-density units, or an optax schedule.
+        model: measurement model of the training z (default `RelativePose()`).
+
+    Returns:
+        `(params, history)`: the parameters after the last step and a `FitHistory`.
+    """
+    if not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps must be an int >= 1, got {steps!r}")
+    fn = _loss_fn(loss)
+    batch = as_batch(training)
+    model = RelativePose() if model is None else model
+    return _fit(params0, batch, fn, steps, learning_rate, model)
+
+
+def _fit(params0, batch, fn, steps, learning_rate, model):
+    opt = optax.adam(learning_rate)
+
+    @jax.jit
+    def go(p0, data):
+        def step(carry, _):
+            p, state = carry
+            value, grad = jax.value_and_grad(lambda q: fn(q, data, model=model))(p)
+            updates, state = opt.update(grad, state, p)
+            return (optax.apply_updates(p, updates), state), (value, _vector(p))
+
+        (p, _), (values, history) = lax.scan(step, (p0, opt.init(p0)), None, length=steps)
+        return p, FitHistory(values, history)
+
+    p0 = eskf.NoiseParams(*(jnp.asarray(x, batch.initial.covariance.dtype) for x in params0))
+    return go(p0, batch)
+
+
+def evaluate(params: eskf.NoiseParams, held_out: Any, *, model=None) -> dict[str, Array]:
+    """Both losses of `params` on held-out runs: `{"nll": ..., "trajectory": ...}` (0-d arrays)."""
+    batch = as_batch(held_out)
+    return {
+        "nll": nll_loss(params, batch, model=model),
+        "trajectory": trajectory_loss(params, batch, model=model),
+    }

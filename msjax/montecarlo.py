@@ -1,0 +1,629 @@
+"""Monte-Carlo drift and consistency studies of the ESKF on simulated IMU + VO (DESIGN.md §5, §12).
+
+Each run flies the analytic trajectory of a synthetic grid sequence
+(`msjax.data.trajectories`, the `trajN` part of the name; nothing is rendered) with its own
+seeded IMU noise (`imu.simulate_measurements`), its own initial estimation error drawn from the
+initial covariance, and simulated visual-odometry measurements at `vo_rate`:
+
+- `mode="relative"`: the relative pose between consecutive camera frames,
+  `[R_aᵀ(p_b - p_a) + n_p, Log(R_aᵀ R_b Exp(n_θ))]`, used by stochastic cloning
+  (`measurements.RelativePose`, `clone_after` at every frame; Roumeliotis & Burdick 2002);
+- `mode="absolute"`: the thesis's chained VO pose (thesis eq. 38-39, corrected in DESIGN §16),
+  `p_k = p_{k-1} + R_{k-1} Δp_k`, `R_k = R_{k-1} ΔR_k` from the same noisy relative poses, its
+  covariance grown by first-order composition
+  `P_k = J P_{k-1} Jᵀ + J_n R_rel J_nᵀ`, `J = [[I, -R_{k-1}[Δp]x], [0, ΔRᵀ]]`,
+  `J_n = blockdiag(R_{k-1}, I)`, fed to `measurements.AbsolutePose` as if independent — which
+  it is not (consecutive chained poses share all earlier noise), so the filter is overconfident.
+
+Sample convention (as `eskf.run`): IMU sample k at `t_k = k / imu_rate` is integrated over
+`dt_k = t_{k+1} - t_k`; output k of the filter is the state at `t_{k+1}`, compared with the
+ground truth there. The pose error is `[p - p̂, Log(R̂ᵀ R)]` (right perturbation, the filter's
+error convention), its NEES `eᵀ P⁻¹ e` with the filter's `[δp, δθ]` covariance.
+
+Scale-out: `study` runs the runs in chunks, each one jitted call of a `vmap` over runs. When
+`len(jax.devices()) > 1` each chunk is sharded along the run axis over a
+`jax.sharding.Mesh` of all devices (runs padded to a multiple of the device count, padding
+dropped). Every run's randomness is `fold_in(key, run_index)`, so results do not depend on the
+chunking or the device count. Multi-host: call `jax.distributed.initialize()` in every process
+before `study` (e.g. one process per host under SLURM or with
+`coordinator_address=..., num_processes=..., process_id=...`); `jax.devices()` then lists the
+devices of all hosts and the same code shards over all of them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pathlib
+import platform
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from msjax.data import synthetic, trajectories
+from msjax.eval import metrics
+from msjax.filters import eskf, imu, measurements, state
+from msjax.geometry import quaternion, so3
+
+MODES = ("relative", "absolute")
+
+POSE_DOF = 6
+"""Dimension of the pose error `[δp, δθ]` whose NEES is averaged."""
+
+DEFAULT_VO_SIGMA = (0.01, math.radians(0.2))
+"""Per-measurement VO noise: translation (m) and rotation (rad) standard deviations."""
+
+DEFAULT_INITIAL_SIGMA = (0.01, 0.01, math.radians(0.2), 0.005, 5e-4, 0.0)
+"""Initial standard deviations of `[δp (m), δv (m/s), δθ (rad), δa_b (m/s²), δw_b (rad/s), δg]`;
+gravity is known (0)."""
+
+
+class Truth(NamedTuple):
+    """Ground truth of a batch of runs (the trajectory is shared, the biases are per run).
+
+    Attributes:
+        timestamps: (n,) time of filter output k, `t_{k+1}` (s).
+        positions: (n, 3) `p_wb` (m).
+        quaternions: (n, 4) `q_wb`.
+        velocities: (n, 3) world velocity (m/s).
+        distance: (n,) path length travelled since `t_0` (m).
+        accel_bias: (runs, n, 3) true accelerometer bias (m/s²).
+        gyro_bias: (runs, n, 3) true gyro bias (rad/s).
+    """
+
+    timestamps: Float[Array, " n"]
+    positions: Float[Array, "n 3"]
+    quaternions: Float[Array, "n 4"]
+    velocities: Float[Array, "n 3"]
+    distance: Float[Array, " n"]
+    accel_bias: Float[Array, "runs n 3"]
+    gyro_bias: Float[Array, "runs n 3"]
+
+
+class _Scenario(NamedTuple):
+    """Arrays shared by every run (passed to the jitted chunk, replicated over devices)."""
+
+    kinematics: imu.Kinematics  # n + 1 samples
+    vo_index: Array  # (m,) int, state index (1..n) of each VO frame
+    noise: imu.ImuNoise
+    vo_sigma: Array  # (2,)
+    initial_sigma: Array  # (18,)
+
+
+class _Config(NamedTuple):
+    sequence: str
+    preset: str
+    seconds: float
+    imu_rate: float
+    vo_rate: float
+    mode: str
+    num_steps: int
+    stride: int
+
+
+def trajectory_preset_of(name: str) -> str:
+    """The trajectory preset ("traj1".."traj4") of a grid sequence name (ValueError if unknown)."""
+    traj, _, _ = synthetic.parse_name(name)
+    return traj
+
+
+def _config(
+    *, sequence: str, seconds: float, imu_rate: float, vo_rate: float, mode: str
+) -> _Config:
+    preset = trajectory_preset_of(sequence)
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    for name, value in (("seconds", seconds), ("imu_rate", imu_rate), ("vo_rate", vo_rate)):
+        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    ratio = imu_rate / vo_rate
+    stride = round(ratio)
+    if stride < 1 or abs(ratio - stride) > 1e-9 * ratio:
+        raise ValueError(
+            f"imu_rate / vo_rate must be a whole number >= 1, got {imu_rate} / {vo_rate}"
+        )
+    num_steps = round(seconds * imu_rate)
+    if num_steps < stride:
+        raise ValueError(
+            f"seconds * imu_rate = {num_steps} IMU steps is shorter than one VO interval "
+            f"({stride} steps)"
+        )
+    return _Config(sequence, preset, float(seconds), float(imu_rate), float(vo_rate), mode,
+                   num_steps, stride)  # fmt: skip
+
+
+def _scenario(
+    config: _Config, noise: imu.ImuNoise, vo_sigma, initial_sigma
+) -> tuple[_Scenario, Array]:
+    vo = np.asarray(vo_sigma, np.float64)
+    init = np.asarray(initial_sigma, np.float64)
+    if vo.shape != (2,) or not np.all(np.isfinite(vo)) or np.any(vo <= 0):
+        raise ValueError(f"vo_sigma must be (translation m, rotation rad) > 0, got {vo_sigma!r}")
+    if init.shape != (6,) or not np.all(np.isfinite(init)) or np.any(init < 0):
+        raise ValueError(f"initial_sigma must be 6 finite values >= 0, got {initial_sigma!r}")
+    dens = np.asarray(list(noise), np.float64)
+    if dens.shape != (4,) or not np.all(np.isfinite(dens)) or np.any(dens < 0):
+        raise ValueError(f"noise densities must be finite and >= 0, got {noise!r}")
+    t = np.arange(config.num_steps + 1, dtype=np.float64) / config.imu_rate
+    kin = trajectories.kinematics(config.preset, t)
+    vo_index = jnp.arange(config.stride, config.num_steps + 1, config.stride)
+    dtype = kin.positions.dtype
+    scen = _Scenario(
+        kinematics=kin,
+        vo_index=vo_index,
+        noise=imu.ImuNoise(*(jnp.asarray(d, dtype) for d in dens)),
+        vo_sigma=jnp.asarray(vo, dtype),
+        initial_sigma=jnp.repeat(jnp.asarray(init, dtype), 3),
+    )
+    return scen, jnp.asarray(t, dtype)
+
+
+def _compose_covariance(cov: Array, r_prev: Array, dp: Array, dr: Array, rel_cov: Array) -> Array:
+    """First-order covariance of `T_prev · ΔT` in the `[δp world, δθ right]` convention."""
+    eye = jnp.eye(3, dtype=cov.dtype)
+    zero = jnp.zeros((3, 3), cov.dtype)
+    j = jnp.block([[eye, -r_prev @ so3.hat(dp)], [zero, dr.T]])
+    jn = jnp.block([[r_prev, zero], [zero, eye]])
+    return j @ cov @ j.T + jn @ rel_cov @ jn.T
+
+
+def _simulate_one(key: Array, scen: _Scenario, mode: str, model_dim: int):
+    """Inputs, initial filter state and true biases of one run (pure, vmapped by the callers)."""
+    k_imu, k_init, k_vo = jax.random.split(key, 3)
+    kin = scen.kinematics
+    dtype = kin.positions.dtype
+    n = kin.timestamps.shape[0] - 1
+    m = scen.vo_index.shape[0]
+    # Initial error drawn from the initial covariance: truth = estimate ⊕ δ for p, v, θ; the
+    # estimate's biases are zero and the true biases are δ_ab, δ_wb.
+    delta = scen.initial_sigma * jax.random.normal(k_init, (state.ERROR_DIM,), dtype)
+    meas = imu.simulate_measurements(
+        k_imu, kin, scen.noise, initial_accel_bias=delta[9:12], initial_gyro_bias=delta[12:15]
+    )
+    truth0 = state.make_state(kin.positions[0], kin.quaternions[0], velocity=kin.velocities[0])
+    inverse = jnp.concatenate([-delta[:9], jnp.zeros((9,), dtype)])
+    nominal0 = state.boxplus(truth0, inverse)
+    initial = eskf.initial_state(nominal0, scen.initial_sigma)
+
+    # VO: noisy relative poses between consecutive frames (frame 0 at t_0).
+    prev = jnp.concatenate([jnp.zeros((1,), scen.vo_index.dtype), scen.vo_index[:-1]])
+    r_all = quaternion.to_matrix(kin.quaternions)
+    r_a, r_b = r_all[prev], r_all[scen.vo_index]
+    p_a, p_b = kin.positions[prev], kin.positions[scen.vo_index]
+    dp_true = jnp.einsum("mji,mj->mi", r_a, p_b - p_a)
+    dr_true = jnp.einsum("mji,mjk->mik", r_a, r_b)
+    noise_vo = jax.random.normal(k_vo, (m, 6), dtype) * jnp.repeat(scen.vo_sigma, 3)[None, :]
+    dp = dp_true + noise_vo[:, :3]
+    dr = dr_true @ so3.exp(noise_vo[:, 3:])
+    rel_cov = jnp.diag(jnp.repeat(scen.vo_sigma**2, 3))
+    if mode == "relative":
+        z = jnp.concatenate([dp, so3.log(dr)], axis=-1)
+        z_cov = jnp.broadcast_to(rel_cov, (m, 6, 6))
+    else:
+
+        def chain(carry, x):
+            r, p, cov = carry
+            dp_k, dr_k = x
+            cov = _compose_covariance(cov, r, dp_k, dr_k, rel_cov)
+            p = p + r @ dp_k
+            r = r @ dr_k
+            return (r, p, cov), (p, so3.log(r), cov)
+
+        carry0 = (r_all[0], kin.positions[0], jnp.zeros((6, 6), dtype))
+        _, (p_abs, rv_abs, covs) = jax.lax.scan(chain, carry0, (dp, dr))
+        z = jnp.concatenate([p_abs, rv_abs], axis=-1)
+        z_cov = covs
+    step = scen.vo_index - 1  # filter step k ends at state index k + 1
+    has = jnp.zeros((n,), bool).at[step].set(True)
+    z_full = jnp.zeros((n, model_dim), dtype).at[step].set(z)
+    cov_full = jnp.broadcast_to(jnp.eye(model_dim, dtype=dtype), (n, model_dim, model_dim))
+    cov_full = cov_full.at[step].set(z_cov)
+    dt = jnp.diff(kin.timestamps)
+    inputs = eskf.RunInputs(
+        dt=dt,
+        gyro=meas.gyro[:n],
+        accel=meas.accel[:n],
+        z=z_full,
+        z_cov=cov_full,
+        has_measurement=has,
+        clone_after=has if mode == "relative" else jnp.zeros((n,), bool),
+    )
+    return inputs, initial, meas.accel_bias[1:], meas.gyro_bias[1:]
+
+
+def model_of(mode: str) -> Any:
+    """The measurement model of a mode: `RelativePose()` or `AbsolutePose()`."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    return measurements.RelativePose() if mode == "relative" else measurements.AbsolutePose()
+
+
+def _truth_arrays(kin: imu.Kinematics):
+    p = kin.positions
+    steps = jnp.linalg.norm(jnp.diff(p, axis=0), axis=-1)
+    return kin.timestamps[1:], p[1:], kin.quaternions[1:], kin.velocities[1:], jnp.cumsum(steps)
+
+
+def simulate_runs(
+    key: Array,
+    *,
+    num_runs: int,
+    sequence: str = "traj1-none-empty",
+    seconds: float = 30.0,
+    imu_rate: float = 200.0,
+    vo_rate: float = 10.0,
+    mode: str = "relative",
+    noise: imu.ImuNoise = imu.MTI_G_710,
+    vo_sigma: tuple[float, float] = DEFAULT_VO_SIGMA,
+    initial_sigma: tuple[float, ...] = DEFAULT_INITIAL_SIGMA,
+) -> tuple[eskf.RunInputs, eskf.FilterState, Truth]:
+    """Simulated inputs of `num_runs` seeded runs on a grid sequence's analytic trajectory.
+
+    Args:
+        key: PRNG key; run r uses `fold_in(key, r)`.
+        num_runs: number of runs (>= 1).
+        sequence: a `synthetic.GRID` name; only its trajectory preset is used.
+        seconds: duration (s); `round(seconds * imu_rate)` IMU steps.
+        imu_rate: IMU sample rate (Hz).
+        vo_rate: VO frame rate (Hz); `imu_rate / vo_rate` must be a whole number.
+        mode: `"relative"` (cloning) or `"absolute"` (chained VO pose), module docstring.
+        noise: the simulator's `ImuNoise` (the filter's `NoiseParams` are the caller's choice).
+        vo_sigma: per-measurement VO noise (translation m, rotation rad).
+        initial_sigma: six standard deviations of the initial error blocks (p, v, θ, a_b, w_b, g),
+            each applied to its 3 axes; the initial estimate is drawn from them.
+
+    Returns:
+        `(inputs, initial, truth)`: `eskf.RunInputs` and `eskf.FilterState` with a leading
+        (num_runs,) axis, and `Truth`.
+
+    Raises:
+        ValueError: unknown sequence or mode, non-positive sizes, rates whose ratio is not whole.
+    """
+    if not isinstance(num_runs, int) or num_runs < 1:
+        raise ValueError(f"num_runs must be an int >= 1, got {num_runs!r}")
+    config = _config(
+        sequence=sequence, seconds=seconds, imu_rate=imu_rate, vo_rate=vo_rate, mode=mode
+    )
+    scen, _ = _scenario(config, noise, vo_sigma, initial_sigma)
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(num_runs))
+    dim = model_of(mode).dim
+    sim = jax.jit(jax.vmap(_simulate_one, in_axes=(0, None, None, None)), static_argnums=(2, 3))
+    inputs, initial, ab, wb = sim(keys, scen, mode, dim)
+    t, p, q, v, dist = _truth_arrays(scen.kinematics)
+    return inputs, initial, Truth(t, p, q, v, dist, ab, wb)
+
+
+def pose_errors(states: state.NominalState, positions: Array, quaternions: Array):
+    """Pose error `[p - p̂, Log(R̂ᵀ R)]` (..., 6) and heading (yaw) error magnitude (..., ) rad."""
+    r_est = quaternion.to_matrix(states.quaternion)
+    r_true = quaternion.to_matrix(quaternions)
+    dtheta = so3.log(jnp.swapaxes(r_est, -1, -2) @ r_true)
+    e = jnp.concatenate([positions - states.position, dtheta], axis=-1)
+    yaw_est = jnp.arctan2(r_est[..., 1, 0], r_est[..., 0, 0])
+    yaw_true = jnp.arctan2(r_true[..., 1, 0], r_true[..., 0, 0])
+    d = yaw_est - yaw_true
+    heading = jnp.abs(jnp.arctan2(jnp.sin(d), jnp.cos(d)))
+    return e, heading
+
+
+def _chunk_fn(mode: str, model, dim: int):
+    """(key, run indices, scenario, params) -> per-run, per-step errors and NEES."""
+
+    def one(key, index, scen, params):
+        inputs, initial, _, _ = _simulate_one(jax.random.fold_in(key, index), scen, mode, dim)
+        out = eskf.run(params, inputs, initial, model=model)
+        kin = scen.kinematics
+        e, heading = pose_errors(out.states, kin.positions[1:], kin.quaternions[1:])
+        nees = metrics.nees(e, out.pose_covariance)
+        return {
+            "position_error": jnp.linalg.norm(e[:, :3], axis=-1),
+            "heading_error": heading,
+            "nees": nees.values,
+            "nees_valid": nees.valid,
+            "status": out.status,
+        }
+
+    return jax.vmap(one, in_axes=(None, 0, None, None))
+
+
+class StudyResult(NamedTuple):
+    """Statistics of a Monte-Carlo study (numpy arrays; per step k at `times[k]`).
+
+    Attributes:
+        config: the study's settings (dict of JSON scalars).
+        times: (n,) s. distance: (n,) m travelled along the truth.
+        position_error_mean, position_error_std: (n,) across runs (m).
+        heading_error_mean, heading_error_std: (n,) across runs (rad).
+        anees_series: (n,) ANEES of the 6-dof pose error at each step.
+        anees: the time average of `anees_series`.
+        anees_band: `(lo, hi)`, 95% band of the ANEES of `runs` consistent runs
+            (`metrics.chi2_band(6, runs)`; conservative for the time average, which varies less).
+        fraction_inside_band: share of steps whose ANEES lies in the band.
+        final_position_error: (mean, std) at the last step (m).
+        seconds_per_run: wall time of the runs after compilation, divided by the runs.
+        compile_seconds: time to compile the chunk function.
+        status_counts: counts of each status bit over all runs and steps.
+        vo_steps: (m,) indices of the VO measurement steps.
+    """
+
+    config: dict
+    times: np.ndarray
+    distance: np.ndarray
+    position_error_mean: np.ndarray
+    position_error_std: np.ndarray
+    heading_error_mean: np.ndarray
+    heading_error_std: np.ndarray
+    anees_series: np.ndarray
+    anees: float
+    anees_band: tuple[float, float]
+    fraction_inside_band: float
+    final_position_error: tuple[float, float]
+    seconds_per_run: float
+    compile_seconds: float
+    status_counts: dict
+    vo_steps: np.ndarray
+
+    def to_json(self) -> dict:
+        """The summary plus the drift curves at the VO steps, as JSON-serialisable values."""
+        k = self.vo_steps
+
+        def curve(a: np.ndarray) -> list[float]:
+            return [float(x) for x in a[k]]
+
+        return {
+            **self.config,
+            "anees": self.anees,
+            "anees_band": [float(self.anees_band[0]), float(self.anees_band[1])],
+            "fraction_inside_band": self.fraction_inside_band,
+            "final_position_error": {
+                "mean": self.final_position_error[0],
+                "std": self.final_position_error[1],
+            },
+            "seconds_per_run": self.seconds_per_run,
+            "compile_seconds": self.compile_seconds,
+            "status_counts": self.status_counts,
+            "devices": len(jax.devices()),
+            "machine": f"{platform.machine()} {platform.system()} {platform.python_version()}",
+            "curves": {
+                "time": curve(self.times),
+                "distance": curve(self.distance),
+                "position_error_mean": curve(self.position_error_mean),
+                "position_error_std": curve(self.position_error_std),
+                "heading_error_mean": curve(self.heading_error_mean),
+                "heading_error_std": curve(self.heading_error_std),
+                "anees": curve(self.anees_series),
+            },
+        }
+
+
+def study(
+    key: Array,
+    *,
+    num_runs: int,
+    sequence: str = "traj1-none-empty",
+    seconds: float = 30.0,
+    imu_rate: float = 200.0,
+    vo_rate: float = 10.0,
+    mode: str = "relative",
+    noise: imu.ImuNoise = imu.MTI_G_710,
+    filter_params: eskf.NoiseParams | None = None,
+    vo_sigma: tuple[float, float] = DEFAULT_VO_SIGMA,
+    initial_sigma: tuple[float, ...] = DEFAULT_INITIAL_SIGMA,
+    chunk_size: int = 256,
+    progress: bool = True,
+    devices: list | None = None,
+) -> StudyResult:
+    """Drift statistics and pose ANEES of `num_runs` ESKF runs, vmapped and sharded by chunk.
+
+    Args:
+        key: PRNG key; run r uses `fold_in(key, r)` (as `simulate_runs`).
+        num_runs, sequence, seconds, imu_rate, vo_rate, mode, noise, vo_sigma, initial_sigma:
+            as `simulate_runs`.
+        filter_params: the filter's noise parameters; default the simulator's (`noise`).
+        chunk_size: runs per jitted call (rounded up to a multiple of the device count).
+        progress: tqdm bar over the chunks.
+        devices: devices to shard over; default `jax.devices()` (module docstring).
+
+    Returns:
+        `StudyResult`.
+
+    Bar-Shalom et al. 2001 §5.4 (ANEES and its chi-square band).
+    """
+    if not isinstance(num_runs, int) or num_runs < 1:
+        raise ValueError(f"num_runs must be an int >= 1, got {num_runs!r}")
+    if not isinstance(chunk_size, int) or chunk_size < 1:
+        raise ValueError(f"chunk_size must be an int >= 1, got {chunk_size!r}")
+    config = _config(
+        sequence=sequence, seconds=seconds, imu_rate=imu_rate, vo_rate=vo_rate, mode=mode
+    )
+    scen, _ = _scenario(config, noise, vo_sigma, initial_sigma)
+    params = eskf.NoiseParams.from_imu_noise(noise) if filter_params is None else filter_params
+    model = model_of(mode)
+    devs = list(jax.devices() if devices is None else devices)
+    ndev = len(devs)
+    chunk = min(chunk_size, num_runs)
+    chunk = -(-chunk // ndev) * ndev
+    fn = _chunk_fn(mode, model, model.dim)
+    index_example = jnp.arange(chunk, dtype=jnp.int32)
+    if ndev > 1:
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        mesh = Mesh(np.array(devs), ("runs",))
+        runs_sharding = NamedSharding(mesh, PartitionSpec("runs"))
+        replicated = NamedSharding(mesh, PartitionSpec())
+        jitted = jax.jit(
+            fn,
+            in_shardings=(replicated, runs_sharding, replicated, replicated),
+            out_shardings=runs_sharding,
+        )
+
+        def place(indices):
+            return jax.device_put(indices, runs_sharding)
+    else:
+        jitted = jax.jit(fn)
+
+        def place(indices):
+            return indices
+
+    start = time.perf_counter()
+    compiled = jitted.lower(key, place(index_example), scen, params).compile()
+    compile_seconds = time.perf_counter() - start
+    starts = list(range(0, num_runs, chunk))
+    parts: list[dict] = []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=num_runs, desc=f"montecarlo {mode}", unit="run")
+    start = time.perf_counter()
+    for s in starts:
+        indices = jnp.arange(s, s + chunk, dtype=jnp.int32)
+        out = jax.device_get(compiled(key, place(indices), scen, params))
+        keep = min(chunk, num_runs - s)
+        parts.append({k: np.asarray(v)[:keep] for k, v in out.items()})
+        if bar is not None:
+            bar.update(keep)
+    elapsed = time.perf_counter() - start
+    if bar is not None:
+        bar.close()
+    res = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return _statistics(config, scen, res, elapsed / num_runs, compile_seconds, num_runs)
+
+
+def _statistics(config, scen, res, seconds_per_run, compile_seconds, num_runs) -> StudyResult:
+    t, _, _, _, dist = (np.asarray(a) for a in _truth_arrays(scen.kinematics))
+    pe, he = res["position_error"], res["heading_error"]
+    series = np.asarray(metrics.anees(res["nees"], mask=res["nees_valid"]))
+    lo, hi = (float(b) for b in metrics.chi2_band(POSE_DOF, num_runs))
+    status = res["status"]
+    counts = {
+        "imu_skipped": int(np.sum((status & 1) != 0)),
+        "gated": int(np.sum((status & 2) != 0)),
+        "unusable": int(np.sum((status & 4) != 0)),
+        "nees_invalid": int(np.sum(~res["nees_valid"])),
+    }
+    cfg = {
+        "runs": num_runs,
+        "mode": config.mode,
+        "sequence": config.sequence,
+        "seconds": config.seconds,
+        "imu_rate": config.imu_rate,
+        "vo_rate": config.vo_rate,
+    }
+    return StudyResult(
+        config=cfg,
+        times=t,
+        distance=dist,
+        position_error_mean=pe.mean(axis=0),
+        position_error_std=pe.std(axis=0),
+        heading_error_mean=he.mean(axis=0),
+        heading_error_std=he.std(axis=0),
+        anees_series=series,
+        anees=float(series.mean()),
+        anees_band=(lo, hi),
+        fraction_inside_band=float(np.mean((series >= lo) & (series <= hi))),
+        final_position_error=(float(pe[:, -1].mean()), float(pe[:, -1].std())),
+        seconds_per_run=float(seconds_per_run),
+        compile_seconds=float(compile_seconds),
+        status_counts=counts,
+        vo_steps=np.asarray(scen.vo_index) - 1,
+    )
+
+
+def write_plots(result: StudyResult, path: str | pathlib.Path) -> list[pathlib.Path]:
+    """PNG figures of a study: drift vs time and vs distance (mean ± std), ANEES with its band.
+
+    `path` is a file stem or a folder: writes `<stem>_time.png`, `<stem>_distance.png` and
+    `<stem>_nees.png` (in a folder: `montecarlo_*.png`). Returns the written paths.
+    """
+    from msjax.eval import plots
+
+    base = pathlib.Path(path)
+    if base.is_dir() or str(path).endswith(("/", "\\")):
+        base.mkdir(parents=True, exist_ok=True)
+        base = base / "montecarlo"
+    elif base.suffix.lower() == ".png":
+        base = base.with_suffix("")
+    if not base.parent.is_dir():
+        raise FileNotFoundError(f"msjax montecarlo: plot folder {base.parent} does not exist")
+    mean, std = result.position_error_mean, result.position_error_std
+    curves = {"mean": mean, "mean + std": mean + std, "mean - std": np.maximum(mean - std, 0.0)}
+    written = [pathlib.Path(f"{base}_distance.png"), pathlib.Path(f"{base}_time.png"),
+               pathlib.Path(f"{base}_nees.png")]  # fmt: skip
+    plots.plot_drift(result.distance, curves, written[0])
+    # Against time: the same drift plot with time on the x axis (heading in degrees beside).
+    heading = np.degrees(result.heading_error_mean)
+    plots.plot_drift(result.times, {**curves, "heading mean (deg)": heading}, written[1])
+    plots.plot_nees(result.times, result.anees_series, result.anees_band, written[2])
+    return written
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the `montecarlo` command to an argparse subparsers object; returns its parser."""
+    p = subparsers.add_parser(
+        "montecarlo",
+        help="Monte-Carlo drift and consistency study of the ESKF on simulated IMU + VO",
+        description="Runs N seeded ESKF runs (simulated IMU and VO on a synthetic grid "
+        "sequence's trajectory, nothing rendered) in one vmap per chunk, sharded over all "
+        "devices, and reports drift statistics and the ANEES of the pose error with its band.",
+    )
+    p.add_argument("--runs", type=int, default=200, help="number of runs (200)")
+    p.add_argument("--sequence", default="traj1-none-empty", help="grid sequence name")
+    p.add_argument("--seconds", type=float, default=30.0, help="duration per run, s (30)")
+    p.add_argument("--rate", type=float, default=200.0, help="IMU rate, Hz (200)")
+    p.add_argument("--vo-rate", type=float, default=10.0, help="VO frame rate, Hz (10)")
+    p.add_argument("--mode", default="relative", help="relative (cloning) or absolute")
+    p.add_argument("--seed", type=int, default=0, help="random seed (0)")
+    p.add_argument("--chunk", type=int, default=256, help="runs per jitted call (256)")
+    p.add_argument("--json", default=None, help="write the statistics as JSON to this path")
+    p.add_argument("--plot", default=None, help="write PNGs to this stem or folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_command)
+    return p
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """Run `msjax montecarlo` from parsed arguments; prints a summary; returns 0."""
+    if args.runs < 1:
+        raise SystemExit(f"msjax montecarlo: --runs must be >= 1, got {args.runs}")
+    if args.chunk < 1:
+        raise SystemExit(f"msjax montecarlo: --chunk must be >= 1, got {args.chunk}")
+    if args.json is not None and not pathlib.Path(args.json).parent.is_dir():
+        raise SystemExit(f"msjax montecarlo: folder of --json {args.json} does not exist")
+    try:
+        result = study(
+            jax.random.key(args.seed),
+            num_runs=args.runs,
+            sequence=args.sequence,
+            seconds=args.seconds,
+            imu_rate=args.rate,
+            vo_rate=args.vo_rate,
+            mode=args.mode,
+            chunk_size=args.chunk,
+            progress=not args.quiet,
+        )
+    except ValueError as err:
+        raise SystemExit(f"msjax montecarlo: {err}") from None
+    report = result.to_json()
+    lo, hi = result.anees_band
+    print(f"{result.config['runs']} runs, {args.mode} mode, {args.sequence}, "
+          f"{args.seconds:g} s at {args.rate:g} Hz IMU / {args.vo_rate:g} Hz VO")  # fmt: skip
+    print(f"  ANEES (6-dof pose) {result.anees:.3f}, 95% band [{lo:.3f}, {hi:.3f}], "
+          f"{100 * result.fraction_inside_band:.1f}% of steps inside")  # fmt: skip
+    m, s = result.final_position_error
+    print(f"  final position error {m:.4f} ± {s:.4f} m after {result.distance[-1]:.2f} m; "
+          f"heading {math.degrees(result.heading_error_mean[-1]):.3f} deg")  # fmt: skip
+    ms = 1e3 * result.seconds_per_run
+    print(f"  {ms:.2f} ms per run, compile {result.compile_seconds:.1f} s")
+    if args.json is not None:
+        pathlib.Path(args.json).write_text(json.dumps(report, indent=2))
+        print(f"  wrote {args.json}")
+    if args.plot is not None:
+        for path in write_plots(result, args.plot):
+            print(f"  wrote {path}")
+    return 0

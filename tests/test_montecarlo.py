@@ -1,0 +1,139 @@
+"""Tests of msjax.montecarlo: consistency, the sharded path, the command, bad arguments."""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from msjax import montecarlo
+
+# Short runs (brief: 10 s at 100 Hz IMU, 10 Hz VO) keep the 200-run study in one vmapped call.
+SETTINGS = {"seconds": 10.0, "imu_rate": 100.0, "vo_rate": 10.0}
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="msjax")
+    montecarlo.add_parser(parser.add_subparsers(dest="command"))
+    return parser
+
+
+@pytest.fixture(scope="module")
+def relative_report(tmp_path_factory):
+    """The command end to end: 200 relative-mode runs in one chunk, JSON and plots written."""
+    out = tmp_path_factory.mktemp("mc")
+    args = _parser().parse_args([
+        "montecarlo", "--runs", "200", "--seconds", "10", "--rate", "100", "--mode", "relative",
+        "--seed", "0", "--json", str(out / "mc.json"), "--plot", str(out / "mc"), "--quiet",
+    ])  # fmt: skip
+    assert args.func(args) == 0
+    return json.loads((out / "mc.json").read_text()), out
+
+
+def test_command_writes_json_and_plots(relative_report):
+    report, out = relative_report
+    for key in ("runs", "mode", "anees", "anees_band", "final_position_error", "seconds_per_run"):
+        assert key in report
+    assert report["runs"] == 200 and report["mode"] == "relative"
+    assert set(report["final_position_error"]) >= {"mean", "std"}
+    for suffix in ("time", "distance", "nees"):
+        png = out / f"mc_{suffix}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # 100 VO frames in 10 s: the curves are sampled at each.
+    assert len(report["curves"]["anees"]) == 100
+
+
+def test_consistency_relative_inside_band_absolute_overconfident(relative_report):
+    report, _ = relative_report
+    lo, hi = report["anees_band"]
+    # Bar-Shalom's 95% band of the ANEES of 200 consistent runs (chi2(1200) / 200): the
+    # time-average of the per-step ANEES must lie inside (acceptance criterion).
+    assert lo < report["anees"] < hi, report["anees"]
+    assert report["status_counts"]["nees_invalid"] == 0
+    absolute = montecarlo.study(
+        jax.random.key(0), num_runs=200, mode="absolute", progress=False, **SETTINGS
+    )
+    print(f"ANEES relative {report['anees']:.3f}, absolute {absolute.anees:.3f}, "
+          f"band [{lo:.3f}, {hi:.3f}]")  # fmt: skip
+    # The chained pose's covariance ignores the correlation between consecutive chained poses,
+    # so the filter is overconfident: measured ~100 at 20 s; assert clearly above the band.
+    assert absolute.anees > 2 * hi
+
+
+_SHARDED = textwrap.dedent(
+    """
+    import json, jax
+    from msjax import montecarlo
+    assert len(jax.devices()) == 4, jax.devices()
+    r = montecarlo.study(jax.random.key(7), num_runs=6, seconds=2.0, imu_rate=100.0,
+                         vo_rate=10.0, chunk_size=3, progress=False)
+    print(json.dumps({"anees": r.anees, "pe": r.position_error_mean.tolist(),
+                      "he": r.heading_error_std.tolist(), "series": r.anees_series.tolist()}))
+    """
+)
+
+
+def test_sharded_matches_unsharded():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu")  # fmt: skip
+    proc = subprocess.run([sys.executable, "-c", _SHARDED], env=env, capture_output=True,
+                          text=True, timeout=300, check=False)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    sharded = json.loads(proc.stdout.strip().splitlines()[-1])
+    # 6 runs, chunks of 3 padded to 4 on 4 devices: padding and sharding must not change a run.
+    local = montecarlo.study(jax.random.key(7), num_runs=6, seconds=2.0, imu_rate=100.0,
+                             vo_rate=10.0, chunk_size=6, progress=False)  # fmt: skip
+    # Same runs, same float64 operations per run; only the batching differs (1e-9, brief).
+    np.testing.assert_allclose(sharded["pe"], local.position_error_mean, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(sharded["he"], local.heading_error_std, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(sharded["series"], local.anees_series, rtol=1e-9)
+    assert abs(sharded["anees"] - local.anees) <= 1e-9 * abs(local.anees)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"sequence": "traj9-none-empty"}, "unknown synthetic sequence"),
+        ({"mode": "chained"}, "mode must be one of"),
+        ({"seconds": -1.0}, "seconds must be"),
+        ({"imu_rate": 100.0, "vo_rate": 30.0}, "whole number"),
+        ({"num_runs": 0}, "num_runs"),
+        ({"vo_sigma": (0.01, -1.0)}, "vo_sigma"),
+        ({"seconds": 0.05}, "shorter than one VO interval"),
+    ],
+)
+def test_bad_arguments_raise(kwargs, match):
+    base = {"num_runs": 2, "seconds": 1.0, "imu_rate": 100.0, "vo_rate": 10.0}
+    with pytest.raises(ValueError, match=match):
+        montecarlo.simulate_runs(jax.random.key(0), **{**base, **kwargs})
+
+
+def test_command_bad_arguments_exit_with_message(tmp_path):
+    parser = _parser()
+    for argv, match in (
+        (["--runs", "0"], "--runs must be >= 1"),
+        (["--mode", "chained"], "mode must be one of"),
+        (["--json", str(tmp_path / "missing" / "x.json")], "does not exist"),
+    ):
+        args = parser.parse_args(["montecarlo", *argv, "--quiet"])
+        with pytest.raises(SystemExit, match=match):
+            args.func(args)
+
+
+def test_simulated_measurements_are_exact_without_noise():
+    zero = montecarlo.imu.ImuNoise(0.0, 0.0, 0.0, 0.0)
+    inputs, initial, truth = montecarlo.simulate_runs(
+        jax.random.key(0), num_runs=1, seconds=1.0, imu_rate=100.0, vo_rate=10.0, noise=zero,
+        vo_sigma=(1e-12, 1e-12), initial_sigma=(0.0,) * 6,
+    )  # fmt: skip
+    assert inputs.has_measurement.shape == (1, 100) and int(inputs.has_measurement.sum()) == 10
+    # The first relative pose (t0 -> 0.1 s) against the trajectory itself: noise 1e-12.
+    k = 9
+    r0 = montecarlo.quaternion.to_matrix(initial.nominal.quaternion[0])
+    dp = r0.T @ (truth.positions[k] - initial.nominal.position[0])
+    np.testing.assert_allclose(inputs.z[0, k, :3], dp, atol=1e-10)
