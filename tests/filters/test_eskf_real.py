@@ -1,0 +1,91 @@
+"""ESKF acceptance on real data (issue "INS and error-state EKF", DESIGN.md §5).
+
+The experiments live in `benchmarks/real_data.py` (which prints the full table); these tests run
+the same functions on the shared data and skip when it is absent. One `eskf.run` compile per
+model type and input length: EuRoC (AbsolutePose, 20 s) and KITTI (Position, whole drive).
+"""
+
+import importlib.util
+import pathlib
+
+import numpy as np
+import pytest
+
+_PATH = pathlib.Path(__file__).resolve().parents[2] / "benchmarks" / "real_data.py"
+_spec = importlib.util.spec_from_file_location("real_data", _PATH)
+assert _spec is not None and _spec.loader is not None
+rd = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(rd)
+
+
+@pytest.fixture(scope="module")
+def euroc_data():
+    from tests.conftest import data_dir
+
+    root = data_dir()
+    if root is None or not (root / rd.EUROC).is_dir():
+        pytest.skip("real data not found: set $MSJAX_DATA or place it at ../shared/data")
+    return rd.euroc_load(root / rd.EUROC)
+
+
+@pytest.fixture(scope="module")
+def kitti_data():
+    from tests.conftest import data_dir
+
+    root = data_dir()
+    if root is None or not (root / rd.KITTI).is_dir():
+        pytest.skip("real data not found: set $MSJAX_DATA or place it at ../shared/data")
+    return rd.kitti_load(root / rd.KITTI)
+
+
+def test_euroc_gyro_bias_from_pose_updates(shared_data, euroc_data):
+    """Gyro bias after 20 s of 2 Hz gt0 pose updates is within 2e-3 rad/s of gt0's b_w.
+
+    2e-3 rad/s is the issue's acceptance bound. We measure 5.0e-4 (x), 2e-5 (y, z); the
+    filter starts from zero bias (|b_w| = 0.078 rad/s), so the bound is 40x tighter than the
+    initial error: an ESKF whose bias coupling (F_x's δθ-δw_b block) or update is wrong fails.
+    """
+    r = rd.euroc_bias_run(euroc_data, seconds=20.0, rate=2.0)
+    assert r["finite"]
+    assert r["updates"] == 40 and r["accepted"] == 40
+    assert abs(r["seconds"] - 20.0) < 1e-6
+    err = np.abs(np.asarray(r["gyro_bias_error"]))
+    assert np.all(err < 2e-3), r["gyro_bias_error"]
+    # The initial error was the whole bias: the estimate moved from 0 to gt0's value.
+    assert np.linalg.norm(r["gyro_bias_gt"]) > 0.05
+
+
+def test_euroc_ins_drift_10s(shared_data, euroc_data):
+    """Pure INS over 10 s: gt biases subtracted drifts far less than zero biases.
+
+    Measured 1.57 m with gt0's biases, 121 m without. Bounds: < 3 m (about 2x the measured
+    value: Euler at 200 Hz on a 36 m flight, the gt0 biases are themselves estimates) and
+    > 30 m without biases (|b_w| 0.078 rad/s tilts gravity by ~0.4 rad within 10 s).
+    """
+    r = rd.euroc_ins_drift(euroc_data, seconds=10.0)
+    assert r["with_gt_biases"] < 3.0
+    assert r["zero_biases"] > 30.0
+    assert r["with_gt_biases"] < r["zero_biases"] / 10
+
+
+def test_kitti_gps_eskf_beats_raw_gps(shared_data, kitti_data):
+    """ESKF + 1 Hz GPS on the whole KITTI 00 drive scores below the raw GPS's 0.878 m.
+
+    README protocol (0.05 s association, SE(3) alignment, position ATE against cam0 ground
+    truth, estimated IMU poses moved to cam0 by the calibration). The raw GPS score is
+    recomputed here (0.878 m, to 1e-3: the README's three digits). Measured ESKF: 0.620 m
+    against cam0, 0.623 m against the IMU-frame ground truth; we assert the issue's target
+    0.878 m and that no fix was gated (the gated filter with a wrong noise model loses lock,
+    which this catches).
+    """
+    gps = rd.kitti_gps_scores(kitti_data)
+    assert abs(gps["vs_cam0"]["rmse"] - 0.878) < 1e-3
+    assert abs(gps["vs_imu"]["rmse"] - 0.638) < 1e-3
+    r = rd.kitti_eskf(kitti_data)
+    assert r["finite"]
+    assert r["fixes"] == 469 and r["accepted"] == 469
+    # About 4540 ground-truth poses over 0.05 s nearest-stamp association (10 Hz GT, 100 Hz
+    # estimate): the estimate covers the drive.
+    assert r["vs_cam0"]["pairs"] > 4400
+    assert r["vs_cam0"]["rmse"] < 0.878
+    assert r["vs_imu"]["rmse"] < 0.878
