@@ -4,7 +4,14 @@ Imports only `msjax.geometry` (STYLE.md "Layout").
 """
 
 from msjax.filters import eskf, imu, ins, measurements, preintegration, state
-from msjax.filters.eskf import FilterState, NoiseParams, RunInputs, RunOutputs, UpdateInfo
+from msjax.filters.eskf import (
+    FilterState,
+    NoiseParams,
+    RunInputs,
+    RunOutputs,
+    UpdateInfo,
+    make_inputs,
+)
 from msjax.filters.imu import (
     ADIS16448,
     MTI_G_710,
@@ -64,6 +71,7 @@ __all__ = [
     "RunInputs",
     "RunOutputs",
     "UpdateInfo",
+    "make_inputs",
     "Velocity",
     "ZeroVelocity",
     "boxminus",

@@ -146,6 +146,74 @@ class RunInputs(NamedTuple):
     clone_after: Bool[Array, " n"]
 
 
+def make_inputs(
+    timestamps: Float[ArrayLike, " n"],
+    gyro: Float[ArrayLike, "n 3"],
+    accel: Float[ArrayLike, "n 3"],
+    *,
+    measurement_dim: int,
+    measurements: dict[int, tuple[ArrayLike, ArrayLike]] | None = None,
+    clone_after: Bool[ArrayLike, " n"] | None = None,
+) -> RunInputs:
+    """`RunInputs` from IMU timestamps, checked at the Python boundary (DESIGN.md §15).
+
+    Step k integrates sample k over `[t_k, t_{k+1}]`, so n samples give n - 1 steps, and a
+    measurement in slot k is applied at `t_{k+1}`.
+
+    Args:
+        timestamps: (n,) IMU sample times (s), finite and strictly increasing.
+        gyro, accel: (n, 3) IMU samples (NaN / Inf samples are allowed: `run` skips and counts
+            them).
+        measurement_dim: m, the measurement model's `dim`.
+        measurements: `{slot k: (z (m,), R (m, m))}` for the steps that carry a measurement.
+        clone_after: (n - 1,) bool, clone the pose after these steps (default: after each
+            measurement, as relative-pose measurements between slots need).
+
+    Raises:
+        ValueError: naming the offending index for non-finite, duplicated or decreasing
+            timestamps, and for shapes or slots that do not fit.
+    """
+    import numpy as np
+
+    t = np.asarray(timestamps, dtype=np.float64)
+    g, a = np.asarray(gyro), np.asarray(accel)
+    if t.ndim != 1 or t.shape[0] < 2:
+        raise ValueError(f"timestamps must have shape (n,) with n >= 2, got {t.shape}")
+    n = t.shape[0]
+    if g.shape != (n, 3) or a.shape != (n, 3):
+        raise ValueError(f"gyro and accel must have shape ({n}, 3), got {g.shape}, {a.shape}")
+    bad = np.flatnonzero(~np.isfinite(t))
+    if bad.size:
+        raise ValueError(f"timestamps[{bad[0]}] is not finite ({t[bad[0]]})")
+    steps = np.diff(t)
+    bad = np.flatnonzero(~(steps > 0))
+    if bad.size:
+        i = int(bad[0])
+        kind = "duplicated" if steps[i] == 0 else "decreasing"
+        raise ValueError(
+            f"timestamps must be strictly increasing: {kind} at index {i + 1} "
+            f"({t[i + 1]!r} after {t[i]!r})"
+        )
+    m = int(measurement_dim)
+    z = np.zeros((n - 1, m))
+    z_cov = np.broadcast_to(np.eye(m), (n - 1, m, m)).copy()
+    has = np.zeros(n - 1, bool)
+    for k, (zk, rk) in (measurements or {}).items():
+        if not 0 <= int(k) < n - 1:
+            raise ValueError(f"measurement slot {k} outside the {n - 1} steps")
+        zk, rk = np.asarray(zk, np.float64), np.asarray(rk, np.float64)
+        if zk.shape != (m,) or rk.shape != (m, m):
+            raise ValueError(f"measurement {k}: z must be ({m},) and R ({m}, {m})")
+        z[int(k)], z_cov[int(k)], has[int(k)] = zk, rk, True
+    clone = has.copy() if clone_after is None else np.asarray(clone_after, bool)
+    if clone.shape != (n - 1,):
+        raise ValueError(f"clone_after must have shape ({n - 1},), got {clone.shape}")
+    return RunInputs(
+        jnp.asarray(steps), jnp.asarray(g[:-1]), jnp.asarray(a[:-1]), jnp.asarray(z),
+        jnp.asarray(z_cov), jnp.asarray(has), jnp.asarray(clone),
+    )  # fmt: skip
+
+
 class RunOutputs(NamedTuple):
     """Per-step results of `run`.
 

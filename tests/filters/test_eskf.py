@@ -9,6 +9,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -436,3 +437,25 @@ def test_grad_matches_finite_differences():
         # Central differences: truncation ~h² |f'''| / 6 and round-off ~eps |f| / h, both far
         # below 1e-4 relative for this smooth loss of log-parameters.
         np.testing.assert_allclose(float(grad[i]), fd, rtol=1e-4)
+
+
+def test_make_inputs_checks_timestamps_at_the_boundary():
+    t = np.arange(6) * 0.01
+    g = np.zeros((6, 3))
+    a = np.tile([0.0, 0.0, 9.81], (6, 1))
+    z, r = np.zeros(3), np.eye(3)
+    inputs = eskf.make_inputs(t, g, a, measurement_dim=3, measurements={2: (z, r)})
+    assert inputs.dt.shape == (5,) and np.allclose(np.asarray(inputs.dt), 0.01)
+    assert np.asarray(inputs.has_measurement).tolist() == [False, False, True, False, False]
+    assert np.asarray(inputs.clone_after).tolist() == [False, False, True, False, False]
+    for bad, message in (
+        (np.array([0.0, 0.01, 0.01, 0.03, 0.04, 0.05]), "duplicated at index 2"),
+        (np.array([0.0, 0.01, 0.02, 0.015, 0.04, 0.05]), "decreasing at index 3"),
+        (np.array([0.0, 0.01, np.nan, 0.03, 0.04, 0.05]), r"timestamps\[2\] is not finite"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            eskf.make_inputs(bad, g, a, measurement_dim=3)
+    with pytest.raises(ValueError, match="slot 5 outside"):
+        eskf.make_inputs(t, g, a, measurement_dim=3, measurements={5: (z, r)})
+    with pytest.raises(ValueError, match="gyro and accel"):
+        eskf.make_inputs(t, g[:4], a, measurement_dim=3)
