@@ -10,7 +10,6 @@ covariance and bias Jacobians are checked to 1e-9 against `jax.jacfwd` of the de
 Forster's recursions are the exact linearisation.
 """
 
-import gtsam
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,6 +20,8 @@ from msjax.filters.imu import ADIS16448
 from msjax.filters.preintegration import bias_corrected, predict, preintegrate
 from msjax.filters.state import make_state
 from msjax.geometry import so3
+
+gtsam = pytest.importorskip("gtsam", reason="GTSAM comparisons need the dev extra (gtsam)")
 
 N = 100
 NOISE = ADIS16448
