@@ -12,10 +12,6 @@ float64): <= 8 µs per step for one filter inside `run`, >= 500 k filter-steps/s
 """
 
 import argparse
-import json
-import os
-import pathlib
-import platform
 import time
 
 import jax
@@ -23,6 +19,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
+from _common import machine, write_results  # noqa: E402
 
 from msjax import montecarlo  # noqa: E402
 from msjax.filters import eskf, measurements  # noqa: E402
@@ -135,11 +132,7 @@ def main() -> None:
     steps = min(n, 400 if args.quick else 2000)
     results["filterpy_us_per_step"] = 1e6 * _filterpy_steps(one_in, one_init, 6, steps)
     results["speedup_vs_filterpy"] = results["filterpy_us_per_step"] / results["msjax_us_per_step"]
-    results["machine"] = {
-        "platform": platform.platform(), "processor": platform.processor(),
-        "cpus": os.cpu_count(), "python": platform.python_version(), "jax": jax.__version__,
-        "devices": [str(d) for d in jax.devices()],
-    }  # fmt: skip
+    results["machine"] = machine()
     print(f"{'entry':<28}{'value':>14}")
     print(f"{'msjax run, µs/step':<28}{results['msjax_us_per_step']:>14.2f}")
     print(f"{'filterpy EKF, µs/step':<28}{results['filterpy_us_per_step']:>14.2f}")
@@ -147,8 +140,7 @@ def main() -> None:
         print(f"{'msjax B=' + b + ', steps/s':<28}{v:>14.3g}")
     for k, v in results["compile_s"].items():
         print(f"{'compile ' + k + ', s':<28}{v:>14.2f}")
-    out = pathlib.Path(__file__).parent / "results" / "eskf.json"
-    out.write_text(json.dumps(results, indent=2))
+    out = write_results("eskf", results)
     print(f"wrote {out}")
 
 

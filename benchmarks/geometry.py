@@ -10,10 +10,6 @@ then prints a table and writes `benchmarks/results/geometry.json` with a machine
 """
 
 import argparse
-import json
-import os
-import pathlib
-import platform
 import time
 from functools import partial
 
@@ -26,6 +22,7 @@ import jax.numpy as jnp  # noqa: E402
 import jaxlie  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy  # noqa: E402
+from _common import best_time, machine, write_results  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from msjax.geometry import so3  # noqa: E402
@@ -35,18 +32,6 @@ from msjax.geometry.ransac import RansacStatus, pnp_ransac  # noqa: E402
 CAM = PinholeCamera(500.0, 500.0, 320.0, 240.0)
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
 THRESHOLD_PX, CONFIDENCE, HYPOTHESES, N_POINTS = 2.0, 0.9999, 256, 200
-
-
-def best_time(fn, *, repeats: int, inner: int) -> float:
-    """Best over `repeats` of the mean wall time of `inner` calls of `fn()` (seconds)."""
-    fn()
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(inner):
-            fn()
-        best = min(best, (time.perf_counter() - t0) / inner)
-    return best
 
 
 def bench_so3(batches, repeats):
@@ -211,23 +196,6 @@ def bench_ransac(count, repeats):
     return rows
 
 
-def machine():
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "jax_devices": [str(d) for d in jax.devices()],
-        "python": platform.python_version(),
-        "jax": jax.__version__,
-        "numpy": np.__version__,
-        "cv2": cv2.__version__,
-        "cv2_threads": cv2.getNumThreads(),
-        "scipy": scipy.__version__,
-        "jaxlie": getattr(jaxlie, "__version__", "unknown"),
-        "dtype": "float64 (jax_enable_x64), plus one float32 RANSAC row",
-    }
-
-
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small sizes, under a minute")
@@ -273,14 +241,19 @@ def main():
         " hypotheses, then DLT + Gauss-Newton on the inliers)"
     )
 
-    out = pathlib.Path(__file__).resolve().parent / "results" / "geometry.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(
-        json.dumps(
-            {"machine": machine(), "quick": opts.quick, "so3": so3_rows, "pnp_ransac": ransac_rows},
-            indent=2,
-        )
-    )
+    out = write_results(
+        "geometry",
+        {
+            "machine": machine(
+                cv2=cv2.__version__, cv2_threads=cv2.getNumThreads(), scipy=scipy.__version__,
+                jaxlie=getattr(jaxlie, "__version__", "unknown"),
+                dtype="float64 (jax_enable_x64), plus one float32 RANSAC row",
+            ),
+            "quick": opts.quick,
+            "so3": so3_rows,
+            "pnp_ransac": ransac_rows,
+        },
+    )  # fmt: skip
     print(f"\nwrote {out}")
 
 

@@ -14,10 +14,6 @@ and writes `benchmarks/results/ins.json` with a machine description.
 """
 
 import argparse
-import json
-import os
-import pathlib
-import platform
 import time
 from typing import Any
 
@@ -28,6 +24,7 @@ jax.config.update("jax_enable_x64", True)
 import gtsam  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from _common import best_time, machine, write_results  # noqa: E402
 from jax import lax  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
@@ -49,17 +46,6 @@ def samples(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     gyro += 1e-3 * rng.normal(size=gyro.shape)
     accel += 1e-2 * rng.normal(size=accel.shape)
     return gyro, accel, np.full(n, DT)
-
-
-def best_time(fn, *, repeats: int) -> float:
-    """Best wall time (s) of `repeats` calls of `fn()` after one warm-up call."""
-    fn()
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def compile_time(fn, *args) -> tuple[float, Any]:
@@ -108,20 +94,6 @@ def scan_floor(n: int, repeats: int) -> float:
     f = jax.jit(lambda x: lax.scan(lambda c, _: (c + 1.0, c), x, None, length=n))
     x = jnp.zeros(3)
     return best_time(lambda: jax.block_until_ready(f(x)), repeats=repeats) / n
-
-
-def machine() -> dict:
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "jax_devices": [str(d) for d in jax.devices()],
-        "python": platform.python_version(),
-        "jax": jax.__version__,
-        "numpy": np.__version__,
-        "gtsam": "4.3 (wheel; GTSAM_TANGENT_PREINTEGRATION build)",
-        "dtype": "float64 (jax_enable_x64)",
-    }
 
 
 def main():
@@ -204,7 +176,7 @@ def main():
         "memory bandwidth, so the per-op cost of the vmapped body is the suspect."
     )
     out = {
-        "machine": machine(),
+        "machine": machine(gtsam="4.3 (wheel; GTSAM_TANGENT_PREINTEGRATION build)"),
         "quick": opts.quick,
         "n": n,
         "n_batch": n_batch,
@@ -216,9 +188,7 @@ def main():
         "empty_scan_ns_per_iteration": floor * 1e9,
         "pypose": "skipped: pypose not installed",
     }
-    path = pathlib.Path(__file__).parent / "results" / "ins.json"
-    path.parent.mkdir(exist_ok=True)
-    path.write_text(json.dumps(out, indent=2) + "\n")
+    path = write_results("ins", out)
     print(f"wrote {path}")
 
 

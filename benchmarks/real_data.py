@@ -28,12 +28,9 @@ functions below (`euroc_*`, `kitti_*`), so the test and this script measure the 
 
 import argparse
 import functools
-import json
 import math
 import os
 import pathlib
-import platform
-import sys
 import time
 from typing import NamedTuple
 
@@ -554,17 +551,6 @@ def kitti_ins(data: Kitti, *, horizons=(30.0, 60.0)) -> dict:
 # ----------------------------------------------------------------------------- script
 
 
-def _machine() -> dict:
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor(),
-        "cpus": os.cpu_count(),
-        "python": sys.version.split()[0],
-        "jax": jax.__version__,
-        "backend": jax.default_backend(),
-    }
-
-
 def main(argv=None) -> None:
     """Run both experiments, print a table, write benchmarks/results/real_data.json."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -574,7 +560,9 @@ def main(argv=None) -> None:
     here = pathlib.Path(__file__).resolve().parents[1]
     default = here.parent / "shared" / "data"
     root = pathlib.Path(args.data or os.environ.get("MSJAX_DATA") or default)
-    results: dict = {"machine": _machine(), "quick": args.quick}
+    from _common import machine, write_results  # on sys.path when run as a script
+
+    results: dict = {"machine": machine(), "quick": args.quick}
     t0 = time.perf_counter()
 
     ev = euroc_load(root / EUROC)
@@ -626,9 +614,7 @@ def main(argv=None) -> None:
     for name, errs in k["ins"].items():
         print(f"  INS alone {name}: " + ", ".join(f"{h} {v:.2f} m" for h, v in errs.items()))
     print(f"total {results['seconds']:.1f} s")
-    out = here / "benchmarks" / "results" / "real_data.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=2) + "\n")
+    out = write_results("real_data", results)
     print(f"wrote {out}")
 
 

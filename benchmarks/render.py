@@ -8,14 +8,10 @@ a machine description. The target (DESIGN.md §8) is <= 0.2 s per frame on 2 CPU
 """
 
 import argparse
-import json
-import os
-import pathlib
-import platform
 import time
 
-import jax
 import numpy as np
+from _common import machine, write_results
 
 from msjax.data import synthetic
 
@@ -40,16 +36,7 @@ def main() -> None:
     print(f"compile + first frame: {compile_s:.2f} s")
     print(f"per 4-camera frame: best {best:.3f} s, median {median:.3f} s over {repeats}")
     out = {
-        "machine": {
-            "platform": platform.platform(),
-            "processor": platform.processor(),
-            "cpu_count": os.cpu_count(),
-            "jax_devices": [str(d) for d in jax.devices()],
-            "python": platform.python_version(),
-            "jax": jax.__version__,
-            "numpy": np.__version__,
-            "dtype": "float32 rendering",
-        },
+        "machine": machine(dtype="float32 rendering"),
         "quick": args.quick,
         "cameras": {n: list(world.rig[n][2]) for n in world.rig},
         "compile_and_first_frame_s": compile_s,
@@ -58,9 +45,7 @@ def main() -> None:
         "frame_s_all": times,
         "target_s": 0.2,
     }
-    path = pathlib.Path(__file__).parent / "results" / "render.json"
-    path.parent.mkdir(exist_ok=True)
-    path.write_text(json.dumps(out, indent=2))
+    path = write_results("render", out)
     print(f"wrote {path}")
 
 
