@@ -36,6 +36,7 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from msjax.filters import ins
 from msjax.filters.imu import ImuNoise
 from msjax.filters.state import ERROR_DIM, NominalState, boxminus, boxplus
 from msjax.geometry import quaternion, so3
@@ -443,16 +444,35 @@ def process_noise(params: NoiseParams, dt: Float[ArrayLike, ""], dtype) -> Float
     return jnp.diag(diag)
 
 
-def _predict(fs: FilterState, gyro: Array, accel: Array, dt: Array, params: NoiseParams):
-    """`predict` and whether it was applied."""
+def _predict(
+    fs: FilterState, gyro: Array, accel: Array, dt: Array, params: NoiseParams,
+    later: Array | None = None,
+):
+    """`predict` and whether it was applied.
+
+    `later` (2, 6): the [gyro, accel] samples interpolated at mid-step and step end; when given
+    the nominal state is integrated by RK4 (`ins`'s scheme) instead of Euler, while the
+    covariance still uses the Euler-step Jacobian at the step's start (its error is second order
+    in the already small error state).
+    """
     dtype = fs.covariance.dtype
     gyro, accel, dt = (jnp.asarray(a, dtype) for a in (gyro, accel, dt))
     ok = jnp.all(jnp.isfinite(gyro)) & jnp.all(jnp.isfinite(accel)) & jnp.isfinite(dt) & (dt > 0)
+    if later is not None:
+        ok = ok & jnp.all(jnp.isfinite(later))
     # Sanitised inputs keep the unused branch finite (so gradients through `where` stay finite).
     gyro = jnp.where(ok, gyro, 0.0)
     accel = jnp.where(ok, accel, 0.0)
     dt = jnp.where(ok, dt, 0.0)
-    nominal = _propagate(fs.nominal, gyro, accel, dt)
+    if later is None:
+        nominal = _propagate(fs.nominal, gyro, accel, dt)
+    else:
+        x = fs.nominal
+        meas = jnp.concatenate(
+            [jnp.concatenate([gyro, accel])[None], jnp.where(ok, later.astype(dtype), 0.0)]
+        )
+        y = ins._rk4_step(ins._Kinematic(x.position, x.velocity, x.quaternion), dt, meas, x)
+        nominal = x._replace(position=y.p, velocity=y.v, quaternion=y.q)
     fx = jnp.eye(DIM, dtype=dtype).at[:ERROR_DIM, :ERROR_DIM].set(
         transition_jacobian(fs.nominal, gyro, accel, dt)
     )
@@ -572,7 +592,7 @@ def update(
 
 def run(
     params: NoiseParams, inputs: RunInputs, initial: FilterState, *, model: Model,
-    gate: float | Float[ArrayLike, ""] | None = None,
+    gate: float | Float[ArrayLike, ""] | None = None, method: str = "euler",
 ) -> RunOutputs:
     """The ESKF over n IMU samples as one `lax.scan` (DESIGN.md §5).
 
@@ -585,6 +605,10 @@ def run(
         initial: `FilterState` before step 0.
         model: measurement model (a pytree; its static fields are static under jit).
         gate: chi-square NIS threshold or None.
+        method: nominal integration, `"euler"` (DESIGN.md §4, default) or `"rk4"` (static):
+            RK4 on IMU samples interpolated at mid-step and step end by `ins`'s 4-point
+            Lagrange stencil; a non-finite sample then also skips the steps whose stencil
+            touches it.
 
     Returns:
         `RunOutputs`. Pure, jit-able, `vmap`-able over params / inputs / initial, and
@@ -599,11 +623,23 @@ def run(
     ):
         if jnp.shape(arr) != shape:
             raise ValueError(f"inputs.{name} must have shape {shape}, got {jnp.shape(arr)}")
+    if method not in ("euler", "rk4"):
+        raise ValueError(f"method must be 'euler' or 'rk4', got {method!r}")
     pose_index = jnp.concatenate([jnp.arange(0, 3), jnp.arange(6, 9)])
+    dtype = initial.covariance.dtype
+    if method == "rk4":
+        samples = jnp.concatenate([inputs.gyro, inputs.accel], axis=-1).astype(dtype)
+        dt_in = jnp.asarray(inputs.dt, dtype)
+        safe_dt = jnp.where(jnp.isfinite(dt_in) & (dt_in > 0), dt_in, 0.0)
+        later, well_posed = ins._interpolate(samples, safe_dt, (0.5, 1.0))
+        later = jnp.where(well_posed[None, :, None], later, samples[None])
+        later = jnp.swapaxes(later, 0, 1)  # (n, 2, 6)
+    else:
+        later = jnp.zeros((n, 0), dtype)
 
     def body(fs: FilterState, step):
-        dt, gyro, accel, z, z_cov, has, do_clone = step
-        fs, imu_ok = _predict(fs, gyro, accel, dt, params)
+        dt, gyro, accel, z, z_cov, has, do_clone, nxt = step
+        fs, imu_ok = _predict(fs, gyro, accel, dt, params, nxt if method == "rk4" else None)
         has = jnp.asarray(has, bool)
 
         def skip(fs):
@@ -626,6 +662,6 @@ def run(
                info.accepted, info.innovation, status)
         return fs, out
 
-    final, outs = lax.scan(body, initial, tuple(inputs), length=n)
+    final, outs = lax.scan(body, initial, (*inputs, later), length=n)
     states, diag, pose_cov, nis, accepted, innovations, status = outs
     return RunOutputs(states, diag, pose_cov, nis, accepted, innovations, status, final)

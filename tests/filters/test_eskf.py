@@ -158,6 +158,29 @@ def test_zero_noise_run_is_the_euler_ins():
     assert 1e-4 < float(err[-1]) < 0.5
 
 
+def test_zero_noise_rk4_run_reproduces_ground_truth_below_a_millimetre():
+    """Issue acceptance: zero noise, no measurements, RK4 at 200 Hz: < 1 mm after 30 s."""
+    n = int(30 * RATE)
+    t = np.arange(n + 1) / RATE
+    kin = trajectories.kinematics("traj2", t)
+    meas = imu.ideal_measurements(kin)
+    x0 = state.make_state(kin.positions[0], kin.quaternions[0], velocity=kin.velocities[0])
+    inputs = eskf.RunInputs(
+        jnp.full((n,), 1.0 / RATE), meas.gyro[:-1], meas.accel[:-1], jnp.zeros((n, 6)),
+        jnp.broadcast_to(jnp.eye(6), (n, 6, 6)), jnp.zeros((n,), bool), jnp.zeros((n,), bool),
+    )  # fmt: skip
+    run = jax.jit(lambda i, f: eskf.run(ZERO_NOISE, i, f, model=ABS, method="rk4"))
+    out = run(inputs, eskf.initial_state(x0, jnp.zeros(18)))
+    err = np.linalg.norm(np.asarray(out.states.position[-1]) - np.asarray(kin.positions[-1]))
+    # ins.integrate(method="rk4") ends 6.2e-9 m off on this trajectory (tests/data); the
+    # filter's nominal uses the same scheme, so it must be far below the 1 mm of the issue.
+    assert err < 1e-6, err
+    assert not bool(jnp.any(out.status))
+    with pytest.raises(ValueError, match="method must be"):
+        eskf.run(ZERO_NOISE, inputs, eskf.initial_state(x0, jnp.zeros(18)), model=ABS,
+                 method="midpoint")  # fmt: skip
+
+
 def test_exact_measurements_stay_at_the_ins_error_level():
     zero_r = jnp.broadcast_to(jnp.eye(6), (N, 6, 6))
     ins_out = RUN(ZERO_NOISE, inputs_with(IDEAL.gyro, IDEAL.accel, true_poses(), zero_r,
