@@ -120,15 +120,25 @@ def main() -> None:
         t = time.perf_counter()
         fn.lower(*a).compile()
         results["compile_s"][name] = time.perf_counter() - t
-    throughput = {}
+    throughput, shared_throughput = {}, {}
     runb = jax.jit(jax.vmap(lambda i, f: eskf.run(params, i, f, model=model)))
+    # The measurement schedule shared by all runs (as in `montecarlo.study`): unbatched, the
+    # update's `lax.cond` stays a branch instead of becoming a select under `vmap`.
+    axes = eskf.RunInputs(0, 0, 0, 0, 0, None, None)
+    runs = jax.jit(jax.vmap(lambda i, f: eskf.run(params, i, f, model=model), in_axes=(axes, 0)))
     for b in batches:
         sub = jax.tree.map(lambda x, b=b: x[:b], (inputs_b, initial_b))
         t = time.perf_counter()
         cb = runb.lower(*sub).compile()
         results["compile_s"][f"vmap_run_B{b}"] = time.perf_counter() - t
         throughput[str(b)] = b * n / _timed(cb, *sub, repeats=2)
+        shared = sub[0]._replace(
+            has_measurement=sub[0].has_measurement[0], clone_after=sub[0].clone_after[0]
+        )
+        cs = runs.lower(shared, sub[1]).compile()
+        shared_throughput[str(b)] = b * n / _timed(cs, shared, sub[1], repeats=2)
     results["msjax_filter_steps_per_s"] = throughput
+    results["msjax_filter_steps_per_s_shared_schedule"] = shared_throughput
     steps = min(n, 400 if args.quick else 2000)
     results["filterpy_us_per_step"] = 1e6 * _filterpy_steps(one_in, one_init, 6, steps)
     results["speedup_vs_filterpy"] = results["filterpy_us_per_step"] / results["msjax_us_per_step"]
@@ -138,6 +148,8 @@ def main() -> None:
     print(f"{'filterpy EKF, µs/step':<28}{results['filterpy_us_per_step']:>14.2f}")
     for b, v in throughput.items():
         print(f"{'msjax B=' + b + ', steps/s':<28}{v:>14.3g}")
+    for b, v in shared_throughput.items():
+        print(f"{'  shared schedule B=' + b:<28}{v:>14.3g}")
     for k, v in results["compile_s"].items():
         print(f"{'compile ' + k + ', s':<28}{v:>14.2f}")
     out = write_results("eskf", results)
