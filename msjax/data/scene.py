@@ -30,6 +30,10 @@ MAX_BOXES = 16
 SLOTS = 3  # posters / warm items per surface
 N_SURFACES = 6 + 6 * MAX_BOXES
 AMBIENT_C = 21.0  # room air temperature, degrees Celsius
+# Dark paint and ink absorb more of the room light and run warmer than light paint: a surface
+# of albedo a is ABSORPTION_K (0.5 - a) kelvin above its base temperature, so printed and
+# painted texture shows in LWIR too, with inverted contrast (a few NETD per albedo step).
+ABSORPTION_K = 1.0
 
 # Poster kinds (visible only) and warm-item kinds (thermal only).
 POSTER_NONE, POSTER_CHECKER, POSTER_TEXT, POSTER_BLOBS = 0, 1, 2, 3
@@ -473,7 +477,11 @@ def albedo(scene: Scene, hit: Hit) -> Float[Array, " N"]:
 
 
 def temperature(scene: Scene, hit: Hit) -> Float[Array, " N"]:
-    """Surface temperature (degrees Celsius) at the hits: base, smooth variation, warm items."""
+    """Surface temperature (degrees Celsius) at the hits.
+
+    Base temperature, smooth variation, warm items (radiators, pipes, lamps) and the
+    absorption term `ABSORPTION_K (0.5 - albedo)` that ties visible texture to LWIR.
+    """
     s, uv = hit.surface, hit.uv
     u, v = uv[:, 0], uv[:, 1]
     dt = u.dtype
@@ -490,7 +498,8 @@ def temperature(scene: Scene, hit: Hit) -> Float[Array, " N"]:
     shape = jnp.where(
         kind == WARM_RADIATOR, fins, jnp.where(kind == WARM_PIPE, pipe, lamp)
     )
-    return temp + jnp.where(kind > 0, j_delta * shape, 0.0)
+    absorbed = ABSORPTION_K * (0.5 - albedo(scene, hit))
+    return temp + absorbed + jnp.where(kind > 0, j_delta * shape, 0.0)
 
 
 def shading(scene: Scene, hit: Hit) -> Float[Array, " N"]:

@@ -59,7 +59,7 @@ from msjax.filters import imu as imu_model
 from msjax.geometry import quaternion, se3
 from msjax.geometry.camera import PinholeCamera
 
-CODE_VERSION = "1"
+CODE_VERSION = "2"  # bump when rendered images change (cache key)
 INTERFERENCE = ("none", "visible", "thermal", "both")
 ROUNDS = ("empty", "objects")
 GRID: tuple[str, ...] = tuple(
