@@ -1,0 +1,263 @@
+"""Tests of msjax.ba.motion_only: recovery, robustness, calibrated covariance, gradients.
+
+Compile budget: `solve` compiles one solver per (n, dtype, max_steps, backend) that serves
+mono and stereo problems and every kernel, so this module compiles four programs: the batch
+of DRAWS problems, one problem, one problem with the jaxopt backend, and the gradient.
+"""
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from msjax.ba import motion_only as mo
+from msjax.geometry import se3, so3
+from msjax.geometry.camera import PinholeCamera
+
+CAM = PinholeCamera(500.0, 500.0, 320.0, 240.0)
+BASELINE = 0.5
+N, DRAWS = 60, 500
+# Without the IRLS warm start LM on square-rooted robust residuals converges linearly and
+# took 50-87 steps from the 10 deg / 0.5 m starts (measured); 200 leaves room. The same value
+# everywhere keeps one compiled solver per batch shape.
+MAX_STEPS = 200
+TRUE = se3.Pose(so3.exp(jnp.array([0.1, -0.2, 0.05])), jnp.array([0.3, -0.1, 0.5]))
+
+
+def _batched(stereo, robust, **options):
+    """vmap of `solve` over DRAWS problems (no outer jit: the compiled solver is shared)."""
+    return jax.vmap(
+        partial(
+            mo.solve, stereo=stereo, baseline=BASELINE if stereo else None, robust=robust,
+            max_steps=MAX_STEPS, **options,
+        ),
+        in_axes=(0, 0, 0, 0, None),
+    )  # fmt: skip
+
+
+_single = partial(mo.solve, max_steps=MAX_STEPS)
+
+
+def _scene(seed=0):
+    """N points 3-15 m in front of the true camera, their exact left pixels and depths."""
+    rng = np.random.default_rng(seed)
+    uv = rng.uniform([0.0, 0.0], [640.0, 480.0], (N, 2))
+    z = rng.uniform(3.0, 15.0, N)
+    xc = np.stack([(uv[:, 0] - 320.0) / 500.0 * z, (uv[:, 1] - 240.0) / 500.0 * z, z], -1)
+    r, t = np.asarray(TRUE.rotation), np.asarray(TRUE.translation)
+    return (xc - t) @ r, uv, z  # x_w = Rᵀ (x_c - t)
+
+
+def _observations(stereo, draws, seed, outliers=0):
+    """(draws, N, d) noisy (1 px) observations; the last `outliers` replaced by uniform pixels."""
+    pw, uv, z = _scene()
+    exact = np.stack([uv[:, 0], uv[:, 0] - 500.0 * BASELINE / z, uv[:, 1]], -1) if stereo else uv
+    rng = np.random.default_rng(seed)
+    obs = exact + rng.normal(size=(draws, *exact.shape))
+    if outliers:
+        bad = rng.uniform(0.0, 480.0, (draws, outliers, exact.shape[1])) + 100.0
+        obs[:, N - outliers :] = bad
+    return np.broadcast_to(pw, (draws, N, 3)), obs
+
+
+def _broadcast(pose, draws):
+    return jax.tree.map(lambda a: jnp.broadcast_to(a, (draws, *a.shape)), pose)
+
+
+def _perturbed_starts(draws, seed):
+    """TRUE · Exp(δ0) with a 10 deg rotation and a 0.5 m translation about random axes."""
+    rng = np.random.default_rng(seed)
+    axes = rng.normal(size=(draws, 2, 3))
+    axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+    d0 = np.concatenate([0.5 * axes[:, 0], np.radians(10.0) * axes[:, 1]], -1)
+    return se3.compose(_broadcast(TRUE, draws), se3.exp(jnp.asarray(d0)))
+
+
+def _errors(pose):
+    """δ with TRUE = pose · Exp(δ), per draw (the convention of BAResult.covariance)."""
+    batch = pose.rotation.shape[:-2]
+    truth = jax.tree.map(lambda a: jnp.broadcast_to(a, batch + a.shape), TRUE)
+    return np.asarray(se3.log(se3.relative(pose, truth)))
+
+
+def _first(tree):
+    return jax.tree.map(lambda a: a[0], tree)
+
+
+@pytest.mark.parametrize("stereo", [False, True], ids=["mono", "stereo"])
+def test_recovery_and_calibrated_covariance(stereo):
+    pw, obs = _observations(stereo, DRAWS, seed=1)
+    mask = np.ones((DRAWS, N), bool)
+    # Plain least squares: its Gauss-Newton covariance (JᵀJ)⁻¹ is the estimator's covariance.
+    # (Huber at 1 sigma down-weights ~60% of Gaussian inliers; (JᵀWJ)⁻¹ then overstates the
+    # spread by ~10-16%, measured; a sandwich estimate would be needed there.) Huber's and
+    # Cauchy's recovery from the same kind of starts is checked in the outlier test.
+    solve = _batched(stereo, None)
+    res = solve(_perturbed_starts(DRAWS, 2), pw, obs, mask, CAM)
+    assert np.all(res.status == mo.BAStatus.ok)
+    # Recovery to the noise floor: from the 10 deg / 0.5 m start BA reaches the optimum it
+    # reaches from the true pose. 1e-6 rad / m: the LM step tolerance (default 1e-6), ~1e-3
+    # of the noise floor here (pose standard deviations 2e-4 rad .. 5e-3 m).
+    ref = solve(_broadcast(TRUE, DRAWS), pw, obs, mask, CAM)
+    err = _errors(res.pose)
+    np.testing.assert_allclose(err, _errors(ref.pose), atol=1e-6)
+    # Calibration over 500 draws: empirical covariance of the errors vs the mean returned one.
+    # 15% (the acceptance bound) is 2.4 sampling standard deviations of a variance from 500
+    # draws (sqrt(2/500) = 6.3%).
+    emp = np.cov(err.T)
+    pred = np.asarray(res.covariance).mean(axis=0)
+    np.testing.assert_allclose(np.trace(emp), np.trace(pred), rtol=0.15)
+    np.testing.assert_allclose(np.diag(emp), np.diag(pred), rtol=0.15)
+
+
+@pytest.mark.parametrize("robust", ["huber", "cauchy"])
+def test_outliers_stay_within_twice_the_inlier_only_error(robust):
+    outliers = N // 10
+    pw, obs = _observations(False, DRAWS, seed=3, outliers=outliers)
+    starts = _perturbed_starts(DRAWS, 4)
+    mask = np.ones((DRAWS, N), bool)
+    inl_mask = mask.copy()
+    inl_mask[:, N - outliers :] = False
+    robust_res = _batched(False, robust)(starts, pw, obs, mask, CAM)
+    clean = _batched(False, "huber")(starts, pw, obs, inl_mask, CAM)
+    for res in (robust_res, clean):
+        assert np.all(res.status == mo.BAStatus.ok)
+    e_rob = np.linalg.norm(_errors(robust_res.pose), axis=-1)
+    e_in = np.linalg.norm(_errors(clean.pose), axis=-1)
+    # The acceptance bound: mean error with 10% outliers <= 2x the inlier-only error.
+    assert e_rob.mean() <= 2.0 * e_in.mean()
+    # And the outliers are found: their residuals exceed 3 sigma (at most 2 Gaussian inliers
+    # of 54 beyond 3 sigma: P = 1.1% each for a 2-d residual).
+    assert np.all(np.asarray(robust_res.num_inliers) <= N - outliers + 2)
+
+
+@pytest.mark.slow  # the reverse-mode compile of the solver alone is ~25 s on 2 cores
+def test_implicit_gradients_match_finite_differences():
+    pw, obs = _observations(False, 1, seed=5)
+    pw, obs = jnp.asarray(pw[0]), jnp.asarray(obs[0])
+    mask = jnp.ones(N, bool)
+    start = _first(_perturbed_starts(1, 6))
+    w = jnp.asarray(np.random.default_rng(7).normal(size=6))
+
+    # Tolerances 1e-12 so the solve error (~1e-12 for Huber, measured as the spread over
+    # starts) is far below the difference quotient's resolution; traced, so no extra compile.
+    def loss(o):
+        res = _single(start, pw, o, mask, CAM, robust="huber", rtol=1e-12, atol=1e-12)
+        return jnp.dot(w, se3.log(res.pose))
+
+    g = jax.grad(loss)(obs)
+    v = jnp.asarray(np.random.default_rng(8).normal(size=obs.shape))
+    # h = 1e-3 px: solve error ~1e-12 / h = 1e-9 absolute on a quotient of ~2e-4 (5e-6
+    # relative); larger h lets residuals cross Huber's kink (measured 3e-4 off at h = 1e-2).
+    h = 1e-3
+    fd = (loss(obs + h * v) - loss(obs - h * v)) / (2 * h)
+    # rtol 1e-4: the acceptance bound (measured agreement 4e-6).
+    np.testing.assert_allclose(jnp.vdot(g, v), fd, rtol=1e-4)
+    # The derivative is not trivially zero (so the check can fail).
+    assert abs(float(fd)) > 1e-5
+
+
+def _tile(*arrays):
+    """Each (n, ...) array repeated DRAWS times, so one-off problems reuse the batch compile."""
+    return [np.broadcast_to(np.asarray(a), (DRAWS, *np.shape(a))) for a in arrays]
+
+
+def test_jaxopt_backend_agrees():
+    pw, obs = _observations(False, DRAWS, seed=9, outliers=N // 10)
+    starts = _perturbed_starts(DRAWS, 10)
+    mask = np.ones((DRAWS, N), bool)
+    # Two independent LM implementations from the same 10 deg / 0.5 m start, no warm start,
+    # step tolerance 1e-8 (rad, m): measured agreement <= 6e-9, so 1e-7 (4e-4 of the noise
+    # floor) is a real check that both reach the same robust optimum.
+    tight = dict(warm_steps=0, rtol=1e-8, atol=1e-8)
+    a = _first(_batched(False, "huber", **tight)(starts, pw, obs, mask, CAM))
+    b = _single(
+        _first(starts), pw[0], obs[0], mask[0], CAM, robust="huber", backend="jaxopt", **tight
+    )
+    assert a.status == mo.BAStatus.ok and b.status == mo.BAStatus.ok
+    assert int(a.num_steps) > 5 and int(b.num_steps) > 5  # both really iterated
+    np.testing.assert_allclose(se3.log(se3.relative(a.pose, b.pose)), np.zeros(6), atol=1e-7)
+    # And the default path (IRLS warm start + LM) lands on the same optimum (1e-6: its tol).
+    c = _first(_batched(False, "huber")(starts, pw, obs, mask, CAM))
+    np.testing.assert_allclose(se3.log(se3.relative(a.pose, c.pose)), np.zeros(6), atol=1e-6)
+
+
+@pytest.mark.slow  # compiles the unbatched solver (shared with the gradient test)
+def test_vmap_matches_single():
+    pw, obs = _observations(True, DRAWS, seed=16, outliers=N // 10)
+    starts = _perturbed_starts(DRAWS, 17)
+    mask = np.ones((DRAWS, N), bool)
+    batched = _batched(True, "cauchy")(starts, pw, obs, mask, CAM)
+    for k in (0, DRAWS - 1):
+        one = _single(
+            _first(jax.tree.map(lambda a, k=k: a[k:], starts)), pw[k], obs[k], mask[k], CAM,
+            stereo=True, baseline=BASELINE, robust="cauchy",
+        )  # fmt: skip
+        assert one.status == _first(jax.tree.map(lambda a, k=k: a[k:], batched)).status
+        assert one.status == mo.BAStatus.ok
+        # The same computation per problem (1e-9: float64, same iterations).
+        np.testing.assert_allclose(batched.pose.translation[k], one.pose.translation, atol=1e-9)
+        np.testing.assert_allclose(batched.covariance[k], one.covariance, rtol=1e-6)
+
+
+def test_stereo_without_right_pixels_equals_mono():
+    pw, obs = _observations(True, 1, seed=14)
+    pw, obs, ones = _tile(pw[0], obs[0], np.ones(N, bool))
+    starts = _perturbed_starts(DRAWS, 15)
+    for robust in ("huber", None):
+        mono = _batched(False, robust)(starts, pw, obs[..., [0, 2]], ones, CAM)
+        no_right = jax.vmap(
+            lambda p0, x, o, m, mr, r=robust: mo.solve(
+                p0, x, o, m, CAM, stereo=True, baseline=BASELINE, mask_right=mr, robust=r,
+                max_steps=MAX_STEPS,
+            )
+        )(starts, pw, obs, ones, ~ones)  # fmt: skip
+        assert np.all(mono.status == mo.BAStatus.ok) and np.all(no_right.status == mo.BAStatus.ok)
+        # Masked right pixels contribute nothing: the mono problem (1e-12: same arithmetic).
+        np.testing.assert_allclose(no_right.pose.translation, mono.pose.translation, atol=1e-12)
+        np.testing.assert_allclose(no_right.covariance, mono.covariance, rtol=1e-9)
+    # Least squares: the right pixels add information JᵣᵀJᵣ >= 0, so every variance shrinks.
+    full = _batched(True, None)(starts, pw, obs, ones, CAM)
+    assert np.all(full.status == mo.BAStatus.ok)
+    assert np.all(np.diagonal(full.covariance, axis1=-2, axis2=-1)
+                  < np.diagonal(mono.covariance, axis1=-2, axis2=-1))  # fmt: skip
+
+
+def test_bad_input_gives_status_and_finite_pose0():
+    pw, obs = _observations(False, 1, seed=11)
+    pw, obs = pw[0], obs[0]
+    start = _first(_perturbed_starts(1, 12))
+    cases = {
+        "all masked": (obs, np.zeros(N, bool), mo.BAStatus.too_few_points),
+        "two points": (obs, np.arange(N) < 2, mo.BAStatus.too_few_points),
+        "all outliers": (
+            np.random.default_rng(13).uniform(0, 480, (N, 2)),
+            np.ones(N, bool),
+            mo.BAStatus.too_few_inliers,
+        ),
+        "nan observations": (np.full((N, 2), np.nan), np.ones(N, bool), mo.BAStatus.too_few_points),
+    }
+    # All cases in one batch of DRAWS (the rest repeat the last case): the batch compile.
+    obs_b = np.stack([c[0] for c in cases.values()])
+    mask_b = np.stack([c[1] for c in cases.values()])
+    idx = np.minimum(np.arange(DRAWS), len(cases) - 1)
+    res = _batched(False, "huber")(
+        _broadcast(start, DRAWS), *_tile(pw), obs_b[idx], mask_b[idx], CAM
+    )
+    for k, (name, (_, _, want)) in enumerate(cases.items()):
+        one = jax.tree.map(lambda a, k=k: a[k], res)
+        assert one.status == want, name
+        for leaf in jax.tree.leaves(one):
+            assert np.all(np.isfinite(np.asarray(leaf, float))), name
+        np.testing.assert_array_equal(one.pose.translation, start.translation)
+        np.testing.assert_array_equal(one.pose.rotation, start.rotation)
+    with pytest.raises(ValueError, match="observations"):
+        mo.solve(start, pw, obs[:, :1], np.ones(N, bool), CAM)
+    with pytest.raises(ValueError, match="baseline"):
+        mo.solve(start, pw, np.zeros((N, 3)), np.ones(N, bool), CAM, stereo=True)
+    with pytest.raises(ValueError, match="robust"):
+        mo.solve(start, pw, obs, np.ones(N, bool), CAM, robust="tukey")
+    with pytest.raises(ValueError, match="backend"):
+        mo.solve(start, pw, obs, np.ones(N, bool), CAM, backend="ceres")
