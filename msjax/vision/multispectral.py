@@ -1,0 +1,459 @@
+"""Cross-modal matching, four-way matching, and the per-configuration stereo VO front-end.
+
+Cross-modal descriptors: visible and thermal images of the same edge often have inverted
+contrast (a dark frame on a bright wall in visible, a warm object on a cool wall in LWIR), so
+matching across modalities uses polarity-invariant gradient histograms (orientations modulo pi,
+`features.describe(..., polarity_invariant=True)`), plus a geometric check: the epipolar band of
+a rectified cross-modal pair, a search radius around a predicted position, or a RANSAC
+homography for registered or distant views (`match_cross_modal`).
+
+Four-way matching (thesis chapter 3; section 4.1 discusses how it skews results): a feature
+counts only if it is matched in all four images, i.e. a visible stereo match (visible L/R) and a
+thermal stereo match (thermal L/R) that are linked between the two left images. The link
+predicts, for each visible stereo point X (triangulated in the rectified visible-left camera),
+its pixel in the rectified thermal-left image from the rig calibration, and accepts the thermal
+stereo match nearest in descriptor space among those within `link_radius` pixels of the
+prediction whose own triangulated depth agrees within `link_depth_tolerance` (relative); ratio
+and mutual checks as in stereo matching.
+
+`Frontend(sequence, config).process(k)` turns the frame pair (k, k+1) into 3D-2D
+correspondences for the VO back-end (`msjax.vio.stereo_vo.estimate_motion`). What it outputs per
+configuration (`CONFIGS`):
+- "visible" / "thermal": the rectified stereo pair of that modality; 3D points triangulated at
+  k in the rectified left camera; their left pixels at k+1 (KLT with forward-backward check);
+  their right pixels at k+1 (KLT in the right images, checked against the epipolar band).
+  Thermal images are normalised (`thermal.normalize`) before anything else.
+- "multispectral": the cross-modal pair (visible_left, thermal_left) rectified to a common
+  camera (`stereo.Rectifier`, the Fusiello construction for the synthetic rig), matched with
+  polarity-invariant descriptors; the reference camera is the rectified visible_left, the
+  "right" camera the rectified thermal_left; tracking as above in each.
+- "fourway": the visible pair's output ("visible" above) restricted to the features that are
+  also four-way matched: 3D from the visible pair, tracked in visible_left and visible_right;
+  the thermal pair only validates which features are kept.
+The reference camera (`camera`, `baseline`, `body_from_camera`) is the rectified left camera of
+the visible pair ("visible", "fourway"), of the thermal pair ("thermal") or of the cross-modal
+pair ("multispectral").
+
+Public names: `CONFIGS`, `FrontendStatus`, `FrontendOutput`, `CrossModalMatches`,
+`match_cross_modal`, `FourWayLinks`, `link_fourway`, `Frontend`.
+"""
+
+import enum
+from typing import Any, NamedTuple
+
+import cv2
+import numpy as np
+
+from msjax.data.sequence import Sequence
+from msjax.geometry import se3
+from msjax.geometry.camera import PinholeCamera
+from msjax.vision import features as ft
+from msjax.vision import stereo, thermal, tracking
+
+CONFIGS = ("visible", "thermal", "multispectral", "fourway")
+
+
+class FrontendStatus(enum.IntEnum):
+    """Outcome of one front-end frame pair; anything but OK comes with an all-False mask."""
+
+    OK = 0
+    NO_FEATURES = 1
+    NO_STEREO_MATCHES = 2
+    TRACKING_FAILED = 3
+    BLANK_IMAGE = 4
+    NO_CROSS_MODAL_MATCHES = 5
+
+
+class FrontendOutput(NamedTuple):
+    """3D-2D correspondences of one frame pair (k, k+1), padded to capacity N.
+
+    Attributes:
+        points: (N, 3) float64, metres, in the rectified reference (left) camera at k.
+        pixels: (N, 2) float64, the same points in the rectified reference camera at k+1.
+        pixels_right: (N, 2) float64, in the rectified right camera at k+1 (stereo BA).
+        mask: (N,) bool: points and pixels valid.
+        mask_right: (N,) bool: pixels_right valid too (implies mask).
+        status: a `FrontendStatus` value (int).
+        counts: features, stereo_matches, triangulated, tracked, tracked_right, valid (and
+            cross_modal for "fourway").
+    """
+
+    points: np.ndarray
+    pixels: np.ndarray
+    pixels_right: np.ndarray
+    mask: np.ndarray
+    mask_right: np.ndarray
+    status: int
+    counts: dict[str, int]
+
+
+class CrossModalMatches(NamedTuple):
+    """Matches between a visible and a thermal image, padded to the visible capacity N.
+
+    Attributes:
+        visible: (N, 2) float64 pixels in the visible image.
+        thermal: (N, 2) float64 pixels in the thermal image.
+        mask: (N,) bool, matches that passed the descriptor tests and the geometric check.
+        descriptor_mask: (N,) bool, matches that passed the descriptor tests only.
+    """
+
+    visible: np.ndarray
+    thermal: np.ndarray
+    mask: np.ndarray
+    descriptor_mask: np.ndarray
+
+
+def match_cross_modal(
+    visible: ft.Features,
+    thermal_features: ft.Features,
+    *,
+    ratio: float = 0.9,
+    max_distance: float | None = None,
+    search_radius: float | None = None,
+    geometric: str = "homography",
+    threshold_px: float = 3.0,
+) -> CrossModalMatches:
+    """Match visible to thermal features: descriptors, then a geometric check.
+
+    Args:
+        visible, thermal_features: features of the two images, described with
+            `polarity_invariant=True` (module note).
+        ratio: Lowe's ratio (looser than within a modality: cross-modal descriptors are less
+            distinctive, the geometric check removes what the ratio test lets through).
+        max_distance: optional absolute bound on the descriptor distance.
+        search_radius: if given, candidates lie within this many pixels of the same position
+            (registered or nearly registered images).
+        geometric: "homography" (RANSAC homography with `threshold_px`; right for registered
+            images and distant scenes), or "none".
+        threshold_px: RANSAC reprojection threshold, pixels.
+
+    Returns:
+        `CrossModalMatches`; fewer than 4 descriptor matches leave `mask` all False under
+        "homography".
+    """
+    if geometric not in ("homography", "none"):
+        raise ValueError(f"geometric must be 'homography' or 'none', got {geometric!r}")
+    allowed = None
+    if search_radius is not None:
+        diff = visible.points[:, None, :] - thermal_features.points[None, :, :]
+        allowed = np.sum(diff * diff, axis=-1) < search_radius**2
+    index, valid, _ = ft.match_descriptors(
+        visible, thermal_features, allowed=allowed, ratio=ratio, max_distance=max_distance
+    )
+    pv = np.where(valid[:, None], visible.points, 0.0)
+    pt = np.where(valid[:, None], thermal_features.points[index], 0.0)
+    mask = valid.copy()
+    if geometric == "homography":
+        mask[:] = False
+        idx = np.flatnonzero(valid)
+        if len(idx) >= 4:
+            _, inl = cv2.findHomography(
+                pv[idx].astype(np.float32), pt[idx].astype(np.float32), cv2.RANSAC,
+                float(threshold_px), maxIters=2000, confidence=0.999,
+            )  # fmt: skip
+            if inl is not None:
+                mask[idx] = inl.reshape(-1).astype(bool)
+    return CrossModalMatches(pv, pt, mask, valid)
+
+
+class FourWayLinks(NamedTuple):
+    """For each visible stereo match, the linked thermal stereo match.
+
+    Attributes:
+        thermal_index: (N,) int64 row of the thermal stereo matches (0 where unlinked).
+        mask: (N,) bool, four-way matched.
+    """
+
+    thermal_index: np.ndarray
+    mask: np.ndarray
+
+
+def link_fourway(
+    visible_points: np.ndarray,
+    visible_mask: np.ndarray,
+    visible_descriptors: np.ndarray,
+    thermal_matches: stereo.StereoMatches,
+    thermal_points: np.ndarray,
+    thermal_mask: np.ndarray,
+    thermal_descriptors: np.ndarray,
+    thermal_from_visible: se3.Pose,
+    thermal_camera: PinholeCamera,
+    *,
+    link_radius: float = 4.0,
+    link_depth_tolerance: float = 0.2,
+    ratio: float = 0.9,
+) -> FourWayLinks:
+    """Link visible stereo points to thermal stereo points (the four-way matching, module note).
+
+    Args:
+        visible_points: (N, 3) triangulated in the rectified visible-left camera, metres.
+        visible_mask: (N,) bool.
+        visible_descriptors: (N, 128) polarity-invariant descriptors at the visible-left pixels.
+        thermal_matches: (M) thermal stereo matches (rectified thermal pair).
+        thermal_points, thermal_mask: (M, 3), (M,) their triangulation in the rectified
+            thermal-left camera.
+        thermal_descriptors: (M, 128) polarity-invariant descriptors at the thermal-left pixels.
+        thermal_from_visible: `x_t = R x_v + t`, rectified visible-left to rectified
+            thermal-left camera.
+        thermal_camera: rectified thermal camera.
+        link_radius: pixels (thermal image) around the predicted position.
+        link_depth_tolerance: relative depth agreement of the two triangulations.
+        ratio: Lowe's ratio among the candidates.
+
+    Returns:
+        `FourWayLinks` (N).
+    """
+    r = np.asarray(thermal_from_visible.rotation, np.float64)
+    t = np.asarray(thermal_from_visible.translation, np.float64)
+    xt = visible_points @ r.T + t
+    z = xt[:, 2]
+    front = visible_mask & (z > 1e-6)
+    zs = np.where(front, z, 1.0)
+    fx, fy, cx, cy = (float(np.asarray(v)) for v in thermal_camera)
+    pred = np.stack([fx * xt[:, 0] / zs + cx, fy * xt[:, 1] / zs + cy], axis=1)
+    diff = pred[:, None, :] - thermal_matches.left[None, :, :]
+    near = np.sum(diff * diff, axis=-1) < link_radius**2
+    zt = thermal_points[:, 2]
+    depth_ok = np.abs(zs[:, None] - zt[None, :]) <= link_depth_tolerance * np.maximum(
+        zt[None, :], 1e-6
+    )
+    allowed = near & depth_ok & front[:, None] & thermal_mask[None, :]
+    a = ft.Features(visible_points[:, :2], visible_descriptors, front)
+    b = ft.Features(thermal_matches.left, thermal_descriptors, thermal_mask)
+    index, valid, _ = ft.match_descriptors(a, b, allowed=allowed, ratio=ratio)
+    return FourWayLinks(index, valid)
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    return img
+
+
+class _Pair:
+    """One rectified stereo pair of the front-end and its per-frame cache."""
+
+    def __init__(self, sequence: Sequence, left: str, right: str, polarity: bool, options):
+        self.left_stream = sequence.cameras[left]
+        self.right_stream = sequence.cameras[right]
+        self.rect = stereo.Rectifier(self.left_stream, self.right_stream)
+        self.polarity = polarity
+        self.opt = options
+        self.cache: dict[int, dict] = {}
+
+    def _image(self, stream, k: int, side: int) -> tuple[np.ndarray, bool]:
+        img = _gray(stream.images[k])
+        if stream.modality == "thermal" or img.dtype != np.uint8:
+            img = thermal.normalize(img, method=self.opt["thermal_method"])
+        blank = thermal.is_blank(img)
+        rect = self.rect.rectify_left(img) if side == 0 else self.rect.rectify_right(img)
+        return rect, blank
+
+    def frame(self, k: int, *, features: bool) -> dict:
+        f = self.cache.get(k)
+        if f is None:
+            left, blank_l = self._image(self.left_stream, k, 0)
+            right, blank_r = self._image(self.right_stream, k, 1)
+            f = {"left": left, "right": right, "blank": blank_l or blank_r}
+            self.cache[k] = f
+            for old in [i for i in self.cache if i < k - 1 or i > k + 1]:
+                del self.cache[old]
+        if features and "matches" not in f:
+            self._stereo(f)
+        return f
+
+    def _stereo(self, f: dict) -> None:
+        o = self.opt
+        n = o["capacity"]
+        if f["blank"]:
+            empty = ft.Features(np.zeros((n, 2)), np.zeros((n, 128), np.float32), np.zeros(n, bool))
+            fl = fr = empty
+        else:
+            region_l = None if self.rect.identity else self.rect.valid_left
+            region_r = None if self.rect.identity else self.rect.valid_right
+            q_l, q_r = (o["thermal_quality"] if s.modality == "thermal" else o["quality"]
+                        for s in (self.left_stream, self.right_stream))  # fmt: skip
+            kw = dict(grid=o["grid"], min_distance=o["min_distance"],
+                      polarity_invariant=self.polarity)  # fmt: skip
+            fl = ft.extract(f["left"], capacity=n, quality=q_l, region=region_l, **kw)
+            # Twice the corners on the right: corners are detected independently in the two
+            # images, and a denser right set more often holds the left corner's partner (on the
+            # synthetic visible pairs 2x raises the correct matches by about a quarter).
+            fr = ft.extract(f["right"], capacity=2 * n, quality=q_r, region=region_r, **kw)
+        m = stereo.match(fl, fr, band=o["band"], ratio=o["ratio"])
+        # Cross-modal pairs are refined on gradient magnitudes: intensity KLT cannot align a
+        # visible patch with a thermal one (different, even inverted, contrast).
+        m = stereo.refine(f["left"], f["right"], m, band=o["band"],
+                          polarity_invariant=self.polarity)  # fmt: skip
+        pts, ok = stereo.triangulate(
+            m, self.rect.camera, self.rect.baseline, min_depth=o["min_depth"],
+            max_depth=o["max_depth"],
+        )  # fmt: skip
+        f.update(features=fl, features_right=fr, matches=m, points=pts, points_mask=ok)
+
+
+class Frontend:
+    """Stereo VO front-end of one camera configuration over a sequence (module note).
+
+    Attributes:
+        config: one of `CONFIGS`.
+        camera: the rectified reference camera (`PinholeCamera` of floats).
+        baseline: metres, of the reference pair.
+        body_from_camera: `T_bc` of the rectified reference camera.
+        capacity: N.
+        num_frames: frames of the sequence; `process(k)` takes 0 <= k < num_frames - 1.
+    """
+
+    def __init__(
+        self,
+        sequence: Sequence,
+        config: str,
+        *,
+        capacity: int = 300,
+        grid: tuple[int, int] = (8, 6),
+        quality: float = 0.01,
+        thermal_quality: float = 0.001,
+        min_distance: float = 8.0,
+        band: float = 1.5,
+        ratio: float = 0.8,
+        window: int = 21,
+        levels: int = 3,
+        fb_threshold: float = 1.0,
+        min_depth: float = 0.1,
+        max_depth: float = 50.0,
+        thermal_method: str = "agc",
+        link_radius: float = 4.0,
+        link_depth_tolerance: float = 0.2,
+    ):
+        """Build rectification maps and options.
+
+        Args:
+            sequence: with the stereo pairs the configuration needs ("visible", "thermal",
+                "multispectral"; "fourway" needs "visible" and "thermal").
+            config: one of `CONFIGS`.
+            capacity: N, corners per image and rows of the output.
+            grid, quality, min_distance: `features.detect` options.
+            thermal_quality: GFTT quality level for thermal images, lower than for visible ones
+                because one hot object sets the scale of the whole image's corner scores.
+            band, ratio: `stereo.match` options.
+            window, levels, fb_threshold: `tracking.track` options.
+            min_depth, max_depth: `stereo.triangulate` limits, metres.
+            thermal_method: `thermal.normalize` method.
+            link_radius, link_depth_tolerance: `link_fourway` options.
+        """
+        if not isinstance(sequence, Sequence):
+            raise ValueError(
+                f"sequence must be a msjax.data.Sequence, got {type(sequence).__name__}"
+            )
+        if config not in CONFIGS:
+            raise ValueError(f"config must be one of {CONFIGS}, got {config!r}")
+        needs = {
+            "visible": ("visible",), "thermal": ("thermal",),
+            "multispectral": ("multispectral",), "fourway": ("visible", "thermal"),
+        }[config]  # fmt: skip
+        for pair in needs:
+            if pair not in sequence.stereo_pairs:
+                raise ValueError(
+                    f"config {config!r} needs stereo pair {pair!r}; sequence {sequence.name!r} "
+                    f"has {sorted(sequence.stereo_pairs)}"
+                )
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        if thermal_method not in ("agc", "clahe"):
+            raise ValueError(f"thermal_method must be 'agc' or 'clahe', got {thermal_method!r}")
+        self.config = config
+        self.capacity = int(capacity)
+        self.sequence = sequence
+        self._opt: dict[str, Any] = dict(
+            capacity=self.capacity, grid=tuple(grid), quality=quality,
+            thermal_quality=thermal_quality, min_distance=min_distance,
+            band=band, ratio=ratio, window=window, levels=levels, fb_threshold=fb_threshold,
+            min_depth=min_depth, max_depth=max_depth, thermal_method=thermal_method,
+        )  # fmt: skip
+        self._link = dict(link_radius=link_radius, link_depth_tolerance=link_depth_tolerance)
+        main = "visible" if config == "fourway" else config
+        left, right = sequence.stereo_pairs[main]
+        self._main = _Pair(sequence, left, right, config == "multispectral", self._opt)
+        self._thermal: _Pair | None = None
+        if config == "fourway":
+            tl, tr = sequence.stereo_pairs["thermal"]
+            # Within the thermal pair, ordinary descriptors; the link computes polarity-
+            # invariant ones at both left images.
+            self._thermal = _Pair(sequence, tl, tr, False, self._opt)
+            # rectified thermal-left from rectified visible-left, through the body frame.
+            bv = self._main.rect.body_from_rectified_left
+            bt = self._thermal.rect.body_from_rectified_left
+            rv, tv = np.asarray(bv.rotation), np.asarray(bv.translation)
+            rt, tt = np.asarray(bt.rotation), np.asarray(bt.translation)
+            self._thermal_from_visible = se3.Pose(rt.T @ rv, rt.T @ (tv - tt))
+        self.camera = self._main.rect.camera
+        self.baseline = self._main.rect.baseline
+        self.body_from_camera = self._main.rect.body_from_rectified_left
+        self.num_frames = len(self._main.left_stream.images)
+
+    def _empty(self, status: FrontendStatus, counts: dict[str, int]) -> FrontendOutput:
+        n = self.capacity
+        z2, z3, f = np.zeros((n, 2)), np.zeros((n, 3)), np.zeros(n, bool)
+        return FrontendOutput(z3, z2, z2.copy(), f, f.copy(), int(status), counts)
+
+    def process(self, k: int) -> FrontendOutput:
+        """Correspondences of frame pair (k, k+1) (`FrontendOutput`; never raises on content).
+
+        Work on frame k+1 (normalised, rectified images) is kept and reused when the next call
+        is `process(k + 1)`.
+        """
+        k = int(k)
+        if not 0 <= k < self.num_frames - 1:
+            raise ValueError(f"k must be in [0, {self.num_frames - 2}], got {k}")
+        o = self._opt
+        f0 = self._main.frame(k, features=True)
+        f1 = self._main.frame(k + 1, features=False)
+        counts = {"features": f0["features"].num_valid, "stereo_matches": f0["matches"].num_valid,
+                  "triangulated": int(np.count_nonzero(f0["points_mask"]))}  # fmt: skip
+        if f0["blank"] or f1["blank"]:
+            return self._empty(FrontendStatus.BLANK_IMAGE, counts)
+        if counts["features"] == 0:
+            return self._empty(FrontendStatus.NO_FEATURES, counts)
+        if counts["triangulated"] == 0:
+            return self._empty(FrontendStatus.NO_STEREO_MATCHES, counts)
+        keep = f0["points_mask"].copy()
+        if self._thermal is not None:
+            t0 = self._thermal.frame(k, features=True)
+            t1 = self._thermal.frame(k + 1, features=False)
+            if t0["blank"] or t1["blank"]:
+                return self._empty(FrontendStatus.BLANK_IMAGE, counts)
+            # Cross-modal link: polarity-invariant descriptors at both left points.
+            dv = ft.describe(f0["left"], f0["matches"].left, keep, polarity_invariant=True)
+            tm = t0["matches"]
+            dt = ft.describe(t0["left"], tm.left, t0["points_mask"], polarity_invariant=True)
+            links = link_fourway(
+                f0["points"], keep, dv, tm, t0["points"], t0["points_mask"], dt,
+                self._thermal_from_visible, self._thermal.rect.camera, **self._link,
+            )  # fmt: skip
+            keep &= links.mask
+            counts["cross_modal"] = int(np.count_nonzero(keep))
+            if counts["cross_modal"] == 0:
+                return self._empty(FrontendStatus.NO_CROSS_MODAL_MATCHES, counts)
+        m = f0["matches"]
+        pix, ok = tracking.track(
+            f0["left"], f1["left"], m.left, keep, window=o["window"],
+            levels=o["levels"], fb_threshold=o["fb_threshold"],
+        )  # fmt: skip
+        counts["tracked"] = int(np.count_nonzero(ok))
+        if counts["tracked"] == 0:
+            return self._empty(FrontendStatus.TRACKING_FAILED, counts)
+        pix_r, ok_r = tracking.track(
+            f0["right"], f1["right"], m.right, ok, window=o["window"],
+            levels=o["levels"], fb_threshold=o["fb_threshold"],
+        )  # fmt: skip
+        # The right track must stay on the epipolar line of the left track, in front.
+        ok_r &= np.abs(pix_r[:, 1] - pix[:, 1]) < o["band"]
+        ok_r &= pix[:, 0] - pix_r[:, 0] > 0.0
+        counts["tracked_right"] = int(np.count_nonzero(ok_r))
+        counts["valid"] = counts["tracked"]
+        pts = np.where(ok[:, None], f0["points"], 0.0)
+        return FrontendOutput(
+            pts, np.where(ok[:, None], pix, 0.0), np.where(ok_r[:, None], pix_r, 0.0),
+            ok, ok_r, int(FrontendStatus.OK), counts,
+        )  # fmt: skip

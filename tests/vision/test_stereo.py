@@ -1,0 +1,170 @@
+"""Tests of msjax/vision/stereo.py: rectification, epipolar matching, triangulation."""
+
+import numpy as np
+import pytest
+
+from msjax.data import euroc, synthetic
+from msjax.vision import features as ft
+from msjax.vision import stereo
+from tests.vision import plane_sequence
+
+
+@pytest.fixture(scope="module")
+def plane():
+    return plane_sequence(frames=1, depth=3.0)
+
+
+def _project(k, x):
+    return (x[:, :2] / x[:, 2:]) @ k[:2, :2].T + k[:2, 2]
+
+
+def test_synthetic_pairs_rectify_to_identity(plane):
+    for pair, baseline in (("visible", 0.12), ("thermal", 0.25)):
+        r = stereo.Rectifier.from_sequence(plane, pair)
+        left = plane.cameras[plane.stereo_pairs[pair][0]]
+        assert r.method == "opencv" and r.identity
+        np.testing.assert_allclose(r.rect_from_left, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(r.rect_from_right, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose([float(v) for v in r.camera], [float(v) for v in left.camera],
+                                   rtol=1e-12)  # fmt: skip
+        np.testing.assert_allclose(r.baseline, baseline, rtol=1e-6)  # float32 rig constants
+        np.testing.assert_allclose(r.body_from_rectified_left.rotation,
+                                   left.body_from_camera.rotation, atol=1e-12)  # fmt: skip
+        img = left.images[0]
+        a, b = r.rectify(img, img)
+        assert a is img and b is img  # identity: no resampling
+
+
+def test_cross_modal_rectification_is_exact():
+    """visible_left + thermal_left: different intrinsics and sizes, a mostly vertical offset."""
+    seq = plane_sequence(frames=1)
+    r = stereo.Rectifier.from_sequence(seq, "multispectral")
+    assert r.method == "fusiello" and not r.identity and r.size == (640, 480)
+    for rot in (r.rect_from_left, r.rect_from_right):
+        np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(np.linalg.det(rot), 1.0, atol=1e-12)
+    # Random points 1-10 m in front: same row in both rectified cameras, positive disparity
+    # f b / Z, to float64 precision.
+    vis, th = seq.cameras["visible_left"], seq.cameras["thermal_left"]
+    rng = np.random.default_rng(0)
+    x_l = np.c_[rng.uniform(-1, 1, (50, 2)), rng.uniform(1, 10, 50)]
+    r_bl, t_bl = (np.asarray(a, np.float64) for a in vis.body_from_camera)
+    r_bt, t_bt = (np.asarray(a, np.float64) for a in th.body_from_camera)
+    x_t = (x_l @ r_bl.T + t_bl - t_bt) @ r_bt  # visible_left -> body -> thermal_left
+    rl = x_l @ r.rect_from_left.T
+    rr = x_t @ r.rect_from_right.T
+    ul, ur = _project(r.k, rl), _project(r.k, rr)
+    np.testing.assert_allclose(ul[:, 1], ur[:, 1], atol=1e-9)
+    np.testing.assert_allclose(ul[:, 0] - ur[:, 0], r.k[0, 0] * r.baseline / rl[:, 2], rtol=1e-9)
+    np.testing.assert_allclose(r.baseline, np.linalg.norm(t_bt - t_bl), rtol=1e-6)
+    with pytest.raises(ValueError, match="vertical"):
+        stereo.Rectifier(vis, th, method="opencv")
+
+
+def test_plane_matches_and_depth(plane):
+    r = stereo.Rectifier.from_sequence(plane, "visible")
+    left = plane.cameras["visible_left"].images[0]
+    right = plane.cameras["visible_right"].images[0]
+    fl, fr = ft.extract(left), ft.extract(right, capacity=600)
+    m = stereo.refine(left, right, stereo.match(fl, fr, band=1.5), band=1.5)
+    assert m.num_valid >= 150
+    assert np.all(np.abs(m.left[m.mask, 1] - m.right[m.mask, 1]) < 1.5)
+    pts, ok = stereo.triangulate(m, r.camera, r.baseline)
+    assert ok.sum() == m.num_valid
+    # Plane at exactly 3 m; the disparity is 19.2 px, KLT-refined to ~0.02 px: 0.1 % of depth.
+    # The block texture repeats, so a wrong match can survive the band and ratio tests (one of
+    # ~200 here); the VO back-end's RANSAC removes such outliers.
+    rel = np.abs(pts[ok, 2] - 3.0) / 3.0
+    assert np.mean(rel < 5e-3) > 0.98
+    # Thesis eq. 1 written out.
+    fx, fy, cx, cy = (float(np.asarray(v)) for v in r.camera)
+    d = m.left[ok, 0] - m.right[ok, 0]
+    z = fx * r.baseline / d
+    expected = np.c_[(m.left[ok, 0] - cx) * z / fx, (m.left[ok, 1] - cy) * z / fy, z]
+    np.testing.assert_allclose(pts[ok], expected, rtol=1e-12)
+    assert not pts[~ok].any()
+
+
+def test_zero_disparity_and_invalid_depth(plane):
+    img = plane.cameras["visible_left"].images[0]
+    f = ft.extract(img)
+    m = stereo.match(f, f)  # right == left: every true partner at zero disparity
+    assert m.num_valid == 0 and not m.left.any()
+    bad = stereo.StereoMatches(np.array([[100.0, 50.0], [100.0, 50.0], [100.0, 50.0]]),
+                               np.array([[100.0, 50.0], [101.0, 50.0], [99.999, 50.0]]),
+                               np.ones(3, bool))  # fmt: skip
+    cam = synthetic.rig()["visible_left"][1]
+    pts, ok = stereo.triangulate(bad, cam, 0.12)  # d = 0, -1, 0.001 px (Z = 57.6 km)
+    assert not ok.any() and np.all(np.isfinite(pts)) and not pts.any()
+
+
+def test_euroc_rectified_rows_agree(shared_data):
+    seq = euroc.read_sequence(shared_data / "euroc_v101_stereo")
+    r = stereo.Rectifier.from_sequence(seq, "visible")
+    assert r.method == "opencv" and not r.identity
+    dys, depths = [], []
+    for k in range(0, 10, 2):
+        left, right = r.rectify(seq.cameras["cam0"].images[k], seq.cameras["cam1"].images[k])
+        fl = ft.extract(left, region=r.valid_left)
+        fr = ft.extract(right, capacity=600, region=r.valid_right)
+        # A 3 px band: the rectification itself is judged here, not forced by the matcher.
+        m = stereo.refine(left, right, stereo.match(fl, fr, band=3.0), band=3.0)
+        dys.append(np.abs(m.left[m.mask, 1] - m.right[m.mask, 1]))
+        pts, ok = stereo.triangulate(m, r.camera, r.baseline)
+        depths.append(pts[ok, 2])
+    dy, z = np.concatenate(dys), np.concatenate(depths)
+    print(f"EuRoC V1_01 rectified |dy|: median {np.median(dy):.3f} px, "
+          f"95% {np.quantile(dy, 0.95):.3f} px over {dy.size} matches; depth median "
+          f"{np.median(z):.2f} m")  # fmt: skip
+    assert dy.size > 400
+    # Calibrated EuRoC rig: rows agree to a fraction of a pixel (measured median 0.08 px,
+    # 99.8 % below 1 px); the rare |dy| > 1 px are wrong matches inside the 3 px band.
+    assert np.median(dy) < 0.2 and np.mean(dy < 1.0) > 0.98
+    # The MAV stands in the Vicon room: the scene lies 1-10 m away.
+    assert 1.0 < np.median(z) < 10.0 and np.quantile(z, 0.05) > 0.3
+
+
+@pytest.mark.slow
+def test_rendered_synthetic_depth(tmp_path, monkeypatch):
+    """On the renderer's images, stereo depth agrees with its ground-truth depth map."""
+    monkeypatch.setenv("MSJAX_CACHE", str(tmp_path))
+    seq = synthetic.sequence("traj1-none-objects", duration=1.0, resolution=(320, 240))
+    r = stereo.Rectifier.from_sequence(seq, "visible")
+    assert r.identity
+    left, right = seq.cameras["visible_left"].images[0], seq.cameras["visible_right"].images[0]
+    fl, fr = ft.extract(left, capacity=200), ft.extract(right, capacity=400)
+    m = stereo.refine(left, right, stereo.match(fl, fr))
+    assert np.all(np.abs(m.left[m.mask, 1] - m.right[m.mask, 1]) < 1.5)
+    pts, ok = stereo.triangulate(m, r.camera, r.baseline)
+    depth = synthetic.frame_labels(seq, "visible_left", 0).depth
+    ij = np.rint(m.left[ok]).astype(int)
+    truth = depth[ij[:, 1], ij[:, 0]]
+    rel = np.abs(pts[ok, 2] - truth) / truth
+    print(f"rendered synthetic: {ok.sum()} points, median relative depth error "
+          f"{np.median(rel):.4f}")  # fmt: skip
+    assert ok.sum() >= 20
+    # Sub-pixel disparities of 4-25 px at 320x240: a few % for most points; corners on depth
+    # edges read the ground truth of the wrong surface, hence the quantile.
+    assert np.median(rel) < 0.03 and np.quantile(rel, 0.8) < 0.08
+
+
+def test_bad_arguments(plane):
+    vis = plane.cameras["visible_left"]
+    with pytest.raises(ValueError, match="left"):
+        stereo.Rectifier("cam0", vis)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="method"):
+        stereo.Rectifier(vis, plane.cameras["visible_right"], method="bouguet")
+    with pytest.raises(ValueError, match="baseline"):
+        stereo.Rectifier(vis, vis)
+    with pytest.raises(ValueError, match="pair"):
+        stereo.Rectifier.from_sequence(plane, "infrared")
+    r = stereo.Rectifier.from_sequence(plane, "visible")
+    with pytest.raises(ValueError, match="left"):
+        r.rectify(np.zeros((10, 10), np.uint8), np.zeros((480, 640), np.uint8))
+    f = ft.extract(vis.images[0], capacity=10)
+    with pytest.raises(ValueError, match="band"):
+        stereo.match(f, f, band=0.0)
+    with pytest.raises(ValueError, match="max_disparity"):
+        stereo.match(f, f, min_disparity=5.0, max_disparity=2.0)
+    with pytest.raises(ValueError, match="baseline"):
+        stereo.triangulate(stereo.match(f, f), r.camera, -0.1)
