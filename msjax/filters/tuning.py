@@ -11,14 +11,24 @@ Two losses over a batch of runs `(inputs, initial, truth_positions)` (leading ru
 - `"trajectory"`: the mean squared position error of `eskf.run`'s estimates against ground
   truth (m²).
 
-`fit` runs Adam (optax) on the log densities for a fixed number of steps as one jitted
-`lax.scan` (one compilation). Identifiability: the white-noise densities set the short-term
-growth of the predicted covariance between measurements and so the spread of the innovations;
-they are identifiable whenever that growth is comparable with the measurement noise R. The
-bias random walks act through the bias drift over the run length and are practically
-unidentifiable from runs of seconds; they are fitted too but should not be trusted.
+`fit` runs Adam or L-BFGS (optax) on the log densities for a fixed number of steps as one
+jitted `lax.scan` (one compilation).
+
+Identifiability (`identifiability`): the white-noise densities set the short-term growth of the
+predicted covariance between measurements and so the spread of the innovations; they are
+identifiable whenever that growth is comparable with the measurement noise R. The bias random
+walks act through the wander of the bias over the run, which the innovations see only once it
+is comparable with R too: long runs and a noisy bias. `identifiability` returns the observed
+information (the Hessian of the summed innovation NLL in the log densities) and the Cramér-Rao
+standard deviations of the log densities it implies, so a user can check before fitting which
+parameters the data can determine. For example, with 10 Hz relative-pose VO (1 mm / 1 mrad)
+and white-noise densities (0.02, 2e-3), 4 runs of 4 s with bias walks (1e-3, 1e-4) give
+log-density standard deviations of about (0.09, 0.12, 3.9, 3.8) — the walks undetermined —
+while 8 runs of 30 s with walks (1e-2, 1e-3) give (0.03, 0.03, 0.12, 0.08) (README,
+"Noise tuning").
 """
 
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -31,6 +41,21 @@ from msjax.filters import eskf
 from msjax.filters.measurements import RelativePose
 
 LOSSES = ("nll", "trajectory")
+OPTIMIZERS = ("adam", "lbfgs")
+
+
+class Identifiability(NamedTuple):
+    """Local identifiability of the four log densities from a batch of runs.
+
+    Attributes:
+        information: (4, 4) observed information, the Hessian of the summed innovation NLL
+            w.r.t. `NoiseParams` (in field order).
+        std: (4,) Cramér-Rao standard deviations of the log densities, `sqrt(diag(I⁻¹))`
+            (a relative error of the densities; NaN where I is not positive definite).
+    """
+
+    information: Float[Array, "4 4"]
+    std: Float[Array, " 4"]
 
 
 class Batch(NamedTuple):
@@ -127,6 +152,40 @@ def nll_loss(params: eskf.NoiseParams, batch: Batch, *, model=None) -> Float[Arr
     return jnp.sum(total) / jnp.maximum(jnp.sum(count), 1.0)
 
 
+def identifiability(
+    params: eskf.NoiseParams, data: Any, *, model=None
+) -> Identifiability:
+    """Observed information and Cramér-Rao bounds of the log densities at `params` (module doc).
+
+    Args:
+        params: the noise parameters to evaluate at (e.g. the fitted or the true ones).
+        data: `(inputs, initial, truth)` batch or a list of them (`as_batch`).
+        model: the measurement model of the batch (default `RelativePose()`).
+
+    Returns:
+        `Identifiability`: the Hessian of `Σ_runs Σ_k 0.5 (νᵀS⁻¹ν + log det S)` in the four log
+        densities (forward-over-reverse autodiff through the filter) and `sqrt(diag(I⁻¹))`
+        (Cholesky solve; NaN if I is not positive definite, i.e. some direction is not
+        identifiable at all).
+    """
+    batch = as_batch(data)
+    model = RelativePose() if model is None else model
+    dtype = batch.initial.covariance.dtype
+
+    def total(v):
+        t, _ = jax.vmap(_run_nll, in_axes=(None, 0, 0, None))(
+            eskf.NoiseParams(*v), batch.inputs, batch.initial, model
+        )
+        return jnp.sum(t)
+
+    info = jax.jit(jax.hessian(total))(_vector(params).astype(dtype))
+    info = 0.5 * (info + info.T)
+    chol = jnp.linalg.cholesky(info)
+    inv = jax.scipy.linalg.cho_solve((chol, True), jnp.eye(4, dtype=dtype))
+    std = jnp.where(jnp.all(jnp.isfinite(chol)), jnp.sqrt(jnp.abs(jnp.diagonal(inv))), jnp.nan)
+    return Identifiability(info, std)
+
+
 def trajectory_loss(params: eskf.NoiseParams, batch: Batch, *, model=None) -> Float[Array, ""]:
     """Mean squared position error (m²) of `eskf.run` over all steps and runs of `batch`."""
     model = RelativePose() if model is None else model
@@ -151,7 +210,8 @@ def fit(
     *,
     loss: str = "nll",
     steps: int = 100,
-    learning_rate: float | optax.Schedule = 0.05,
+    learning_rate: float | optax.Schedule | None = None,
+    optimizer: str = "adam",
     model=None,
 ) -> tuple[eskf.NoiseParams, FitHistory]:
     """Fit the filter's noise parameters by Adam on a loss through the ESKF (DESIGN.md §12).
@@ -161,7 +221,10 @@ def fit(
         training: `(inputs, initial, truth)` batch or a list of them (`as_batch`).
         loss: `"nll"` (innovation likelihood) or `"trajectory"` (position MSE), module doc.
         steps: number of Adam steps (>= 1), run as one jitted `lax.scan`.
-        learning_rate: Adam step size in log-density units, or an optax schedule.
+        learning_rate: Adam step size in log-density units or an optax schedule (None: 0.05);
+            for `"lbfgs"` a scale of the line-searched step (None: the line search alone).
+        optimizer: `"adam"` (optax.adam) or `"lbfgs"` (optax.lbfgs with a zoom line search,
+            fewer steps on this smooth low-dimensional loss).
         model: measurement model of the training z (default `RelativePose()`).
 
     Returns:
@@ -169,21 +232,40 @@ def fit(
     """
     if not isinstance(steps, int) or steps < 1:
         raise ValueError(f"steps must be an int >= 1, got {steps!r}")
+    if optimizer not in OPTIMIZERS:
+        raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}")
     fn = _loss_fn(loss)
     batch = as_batch(training)
     model = RelativePose() if model is None else model
-    return _fit(params0, batch, fn, steps, learning_rate, model)
+    return _fit(params0, batch, fn, steps, learning_rate, model, optimizer)
 
 
-def _fit(params0, batch, fn, steps, learning_rate, model):
-    opt = optax.adam(learning_rate)
+def _fit(params0, batch, fn, steps, learning_rate, model, optimizer):
+    def objective(q, data):
+        return fn(q, data, model=model)
+
+    if optimizer == "adam":
+        opt = optax.adam(0.05 if learning_rate is None else learning_rate)
+    else:
+        # L-BFGS with a zoom line search (Wolfe conditions): on this smooth 4-parameter loss it
+        # needs a few tens of steps where Adam needs hundreds.
+        opt = optax.lbfgs(learning_rate=learning_rate)
 
     @jax.jit
     def go(p0, data):
+        f = functools.partial(objective, data=data)
+        value_and_grad = optax.value_and_grad_from_state(f)
+
         def step(carry, _):
             p, state = carry
-            value, grad = jax.value_and_grad(lambda q: fn(q, data, model=model))(p)
-            updates, state = opt.update(grad, state, p)
+            if optimizer == "adam":
+                value, grad = jax.value_and_grad(f)(p)
+                updates, state = opt.update(grad, state, p)
+            else:
+                value, grad = value_and_grad(p, state=state)
+                updates, state = opt.update(
+                    grad, state, p, value=value, grad=grad, value_fn=f
+                )
             return (optax.apply_updates(p, updates), state), (value, _vector(p))
 
         (p, _), (values, history) = lax.scan(step, (p0, opt.init(p0)), None, length=steps)

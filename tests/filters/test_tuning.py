@@ -10,17 +10,24 @@ import pytest
 from msjax import montecarlo
 from msjax.filters import eskf, imu, tuning
 
+STEPS = 20  # L-BFGS steps (line-searched); Adam needs > 50 for the bias walks
+
 # A noisy IMU and precise VO, so the white-noise densities shape the innovations: over one
 # 0.1 s VO interval the gyro adds 2e-3 * sqrt(0.1) = 6e-4 rad against R's 1e-3 rad, the accel
 # ~1e-3 m against R's 1e-3 m (module docstring of tuning: identifiability).
 NOISE = imu.ImuNoise(0.02, 2e-3, 1e-3, 1e-4)
 TRUE = eskf.NoiseParams.from_imu_noise(NOISE)
+# Bias random walks 10x larger: over 30 s runs the bias wander reaches the scale of R, so all
+# four densities are identifiable (`tuning.identifiability` on 8 such runs: Cramér-Rao standard
+# deviations of the log densities ~0.03, 0.03, 0.12, 0.08; on 4 s runs the walks get ~4).
+NOISE_WALK = imu.ImuNoise(0.02, 2e-3, 1e-2, 1e-3)
+TRUE_WALK = eskf.NoiseParams.from_imu_noise(NOISE_WALK)
 
 
-def _runs(seed: int, num_runs: int, seconds: float) -> tuning.Batch:
+def _runs(seed: int, num_runs: int, seconds: float, noise=NOISE) -> tuning.Batch:
     data = montecarlo.simulate_runs(
         jax.random.key(seed), num_runs=num_runs, seconds=seconds, imu_rate=50.0, vo_rate=10.0,
-        noise=NOISE, vo_sigma=(1e-3, 1e-3),
+        noise=noise, vo_sigma=(1e-3, 1e-3),
     )  # fmt: skip
     return tuning.as_batch(data)
 
@@ -44,26 +51,57 @@ def test_trajectory_gradient_matches_central_differences():
     assert np.all(np.abs(g) > 0)  # every parameter reaches the loss
 
 
-@pytest.mark.slow  # ~90 s: compiles and runs an Adam fit through the filter
-def test_fit_recovers_white_noise_densities_from_10x_off():
-    training = _runs(0, 4, 4.0)
-    held_out = _runs(1, 4, 4.0)
+@pytest.mark.slow  # ~2-3 min: compiles and runs an L-BFGS fit through the filter
+def test_fit_recovers_all_four_densities_from_10x_off():
+    training = _runs(0, 8, 30.0, NOISE_WALK)
+    held_out = _runs(1, 8, 30.0, NOISE_WALK)
     ten = math.log(10.0)
-    start = eskf.NoiseParams(TRUE[0] + ten, TRUE[1] - ten, TRUE[2] + ten, TRUE[3] - ten)
-    params, history = tuning.fit(start, training, loss="nll", steps=40, learning_rate=0.15)
-    ratio = [float(jnp.exp(a - b)) for a, b in zip(params, TRUE, strict=True)]
-    # Identifiable: the white-noise densities (accel, gyro) within 30% (acceptance criterion).
-    # The bias random walks do not shape 4 s of innovations; they are not asserted.
-    assert abs(ratio[0] - 1.0) < 0.3, ratio
-    assert abs(ratio[1] - 1.0) < 0.3, ratio
-    assert history.loss.shape == (40,) and float(history.loss[-1]) < float(history.loss[0])
+    start = eskf.NoiseParams(*(t + s * ten for t, s in zip(TRUE_WALK, (1, -1, 1, -1), strict=True)))
+    params, history = tuning.fit(start, training, loss="nll", steps=STEPS, optimizer="lbfgs")
+    ratio = [float(jnp.exp(a - b)) for a, b in zip(params, TRUE_WALK, strict=True)]
+    # Acceptance: every density within 30% of the simulator's (the Cramér-Rao deviations above
+    # are 3-12%, so 30% is 2.5 of them for the worst-determined, the accel bias walk).
+    np.testing.assert_array_less(np.abs(np.array(ratio) - 1.0), 0.3, err_msg=str(ratio))
+    assert history.loss.shape == (STEPS,) and float(history.loss[-1]) < float(history.loss[0])
     fitted = tuning.evaluate(params, held_out)
     initial = tuning.evaluate(start, held_out)
-    truth = tuning.evaluate(TRUE, held_out)
-    # On held-out runs the fit beats the start and comes within 0.05 nats per update of the
-    # simulator's parameters (a 30% density error costs ~0.1 nats per update here).
+    truth = tuning.evaluate(TRUE_WALK, held_out)
+    # On held-out runs the fit beats the start and comes within 0.02 nats per update of the
+    # simulator's parameters.
     assert float(fitted["nll"]) < float(initial["nll"])
-    assert float(fitted["nll"]) < float(truth["nll"]) + 0.05
+    assert float(fitted["nll"]) < float(truth["nll"]) + 0.02
+
+
+@pytest.mark.slow  # ~90 s: compiles a Hessian through the filter
+def test_identifiability_is_the_hessian_of_the_summed_nll():
+    batch = _runs(0, 4, 4.0)  # the runs the module docstring quotes
+    ident = tuning.identifiability(TRUE, batch)
+    info = np.asarray(ident.information)
+
+    def total(v):
+        t, _ = jax.vmap(tuning._run_nll, in_axes=(None, 0, 0, None))(
+            eskf.NoiseParams(*v), batch.inputs, batch.initial, tuning.RelativePose()
+        )
+        return jnp.sum(t)
+
+    x0 = jnp.stack([jnp.asarray(p) for p in TRUE])
+    dirs = jnp.array([[1.0, 0.0, 0.0, 0.0], [0.5, -0.5, 0.5, 0.5]])
+    h = 1e-3
+    points = jnp.concatenate([x0[None] + h * dirs, x0[None], x0[None] - h * dirs])
+    vals = np.asarray(jax.jit(jax.vmap(total))(points))
+    second = (vals[:2] - 2.0 * vals[2] + vals[3:]) / h**2
+    # Second central differences of the value: O(h²) = 1e-6 relative truncation, rounding
+    # ~eps |L| / h² ~ 1e-8 relative; rtol 1e-4.
+    quad = np.einsum("ki,ij,kj->k", np.asarray(dirs), info, np.asarray(dirs))
+    np.testing.assert_allclose(quad, second, rtol=1e-4)
+    np.testing.assert_allclose(info, info.T, rtol=0, atol=1e-12 * np.abs(info).max())
+    np.testing.assert_allclose(
+        np.asarray(ident.std), np.sqrt(np.diag(np.linalg.inv(info))), rtol=1e-9
+    )
+    # Four runs of 4 s: the white noise is determined (Cramér-Rao ~0.1), the bias walks are
+    # not (~4, i.e. a factor e^4 either way).
+    assert np.all(np.asarray(ident.std[:2]) < 0.3), ident.std
+    assert np.all(np.asarray(ident.std[2:]) > 1.0), ident.std
 
 
 def test_bad_arguments():
