@@ -327,8 +327,19 @@ class World:
 
     def image(self, camera: str, index: int) -> np.ndarray:
         """The image of `camera` at frame `index`, with the thermal FFC freezes applied."""
-        src = self.source[camera][index] if camera in self.source else index
-        return self.frame(int(src))[camera]
+        src = int(self.source[camera][index] if camera in self.source else index)
+        if self._last is not None and self._last[0] == src:
+            return self._last[1][camera]
+        if self.cache_dir is not None:
+            # A cached frame: decode only this camera's PNG (a front-end reads one or two of
+            # the four per configuration).
+            path = self._path(camera, src)
+            if path.exists():
+                im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+                if im is None:
+                    raise OSError(f"cannot read cached frame {path}")
+                return im
+        return self.frame(src)[camera]
 
     def labels(self, camera: str, index: int) -> FrameLabels:
         """Ground-truth labels of `camera` at frame `index` (see `FrameLabels`)."""
