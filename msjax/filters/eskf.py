@@ -19,7 +19,8 @@ for relative-pose measurements (stochastic cloning, Roumeliotis & Burdick 2002).
   `K = P Hᵀ S⁻¹` by a Cholesky solve, Joseph form, inject `x <- x ⊕ δx̂`, reset
   `P <- G P Gᵀ` with `G = blockdiag(I, I, I - [δθ/2]x, I, I, I, I, I - [δθ_c/2]x)`
   (thesis eq. 51-53, Solà 2017 §6.2-6.3).
-- `run`: one `lax.scan` over IMU samples with masked measurement slots.
+- `run`: one `lax.scan` over IMU samples with masked measurement slots; optionally s slots per
+  step (e.g. two VO modalities measuring the same interval), applied one after the other.
 
 Bad input (DESIGN.md §15): an IMU sample with a non-finite value, or a step with `dt <= 0` or
 non-finite, or a step whose result is not finite, leaves the filter unchanged (status bit 1).
@@ -29,7 +30,7 @@ filter unchanged (status bit 4); one whose NIS exceeds the gate likewise (status
 filter state stays finite whenever the initial state is.
 """
 
-from typing import NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -128,22 +129,28 @@ class Model(Protocol):
 class RunInputs(NamedTuple):
     """Per-IMU-sample inputs of `run` (n steps, measurement slots of size m).
 
+    Two forms: one measurement slot per step (`z` (n, m), the default), or s slots per step
+    (`z` (n, s, m), `z_cov` (n, s, m, m), `has_measurement` (n, s)), which `run` applies one
+    after the other within the step (each with its own gate), before the clone.
+
     Attributes:
         dt: (n,) step lengths (s); step k propagates sample k over `dt[k]`.
         gyro: (n, 3) measured body rate `w_m` (rad/s).
         accel: (n, 3) measured specific force `a_m`, body frame (m/s²).
-        z: (n, m) measurement after step k's prediction (ignored where `has_measurement` is off).
-        z_cov: (n, m, m) its noise covariance R (units of z squared).
-        has_measurement: (n,) bool, whether slot k holds a measurement.
+        z: (n, m) or (n, s, m) measurement(s) after step k's prediction (ignored where
+            `has_measurement` is off).
+        z_cov: (n, m, m) or (n, s, m, m) noise covariance R (units of z squared).
+        has_measurement: (n,) or (n, s) bool, whether slot k (slot j of step k) holds a
+            measurement.
         clone_after: (n,) bool, whether to clone the pose at the end of step k.
     """
 
     dt: Float[Array, " n"]
     gyro: Float[Array, "n 3"]
     accel: Float[Array, "n 3"]
-    z: Float[Array, "n m"]
-    z_cov: Float[Array, "n m m"]
-    has_measurement: Bool[Array, " n"]
+    z: Float[Array, "n ... m"]
+    z_cov: Float[Array, "n ... m m"]
+    has_measurement: Bool[Array, "n ..."]
     clone_after: Bool[Array, " n"]
 
 
@@ -153,8 +160,9 @@ def make_inputs(
     accel: Float[ArrayLike, "n 3"],
     *,
     measurement_dim: int,
-    measurements: dict[int, tuple[ArrayLike, ArrayLike]] | None = None,
+    measurements: dict[int, Any] | None = None,
     clone_after: Bool[ArrayLike, " n"] | None = None,
+    slots: int | None = None,
 ) -> RunInputs:
     """`RunInputs` from IMU timestamps, checked at the Python boundary (DESIGN.md §15).
 
@@ -166,9 +174,13 @@ def make_inputs(
         gyro, accel: (n, 3) IMU samples (NaN / Inf samples are allowed: `run` skips and counts
             them).
         measurement_dim: m, the measurement model's `dim`.
-        measurements: `{slot k: (z (m,), R (m, m))}` for the steps that carry a measurement.
+        measurements: `{slot k: (z (m,), R (m, m))}` for the steps that carry a measurement;
+            with `slots=s`, `{step k: [entry_0, ..., entry_{s-1}]}` where each entry is
+            `(z (m,), R (m, m))` or None (that slot empty), at most s entries.
         clone_after: (n - 1,) bool, clone the pose after these steps (default: after each
-            measurement, as relative-pose measurements between slots need).
+            step with a measurement, as relative-pose measurements between slots need).
+        slots: None for one slot per step (`RunInputs` of the (n, m) form), or s >= 1 for the
+            slotted (n, s, m) form.
 
     Raises:
         ValueError: naming the offending index for non-finite, duplicated or decreasing
@@ -196,17 +208,29 @@ def make_inputs(
             f"({t[i + 1]!r} after {t[i]!r})"
         )
     m = int(measurement_dim)
-    z = np.zeros((n - 1, m))
-    z_cov = np.broadcast_to(np.eye(m), (n - 1, m, m)).copy()
-    has = np.zeros(n - 1, bool)
-    for k, (zk, rk) in (measurements or {}).items():
+    if slots is not None and int(slots) < 1:
+        raise ValueError(f"slots must be None or >= 1, got {slots}")
+    s = 1 if slots is None else int(slots)
+    z = np.zeros((n - 1, s, m))
+    z_cov = np.broadcast_to(np.eye(m), (n - 1, s, m, m)).copy()
+    has = np.zeros((n - 1, s), bool)
+    for k, value in (measurements or {}).items():
         if not 0 <= int(k) < n - 1:
             raise ValueError(f"measurement slot {k} outside the {n - 1} steps")
-        zk, rk = np.asarray(zk, np.float64), np.asarray(rk, np.float64)
-        if zk.shape != (m,) or rk.shape != (m, m):
-            raise ValueError(f"measurement {k}: z must be ({m},) and R ({m}, {m})")
-        z[int(k)], z_cov[int(k)], has[int(k)] = zk, rk, True
-    clone = has.copy() if clone_after is None else np.asarray(clone_after, bool)
+        entries: list = [value] if slots is None else list(value)
+        if len(entries) > s:
+            raise ValueError(f"measurement {k}: {len(entries)} entries for {s} slots")
+        for j, entry in enumerate(entries):
+            if entry is None:
+                continue
+            zk, rk = np.asarray(entry[0], np.float64), np.asarray(entry[1], np.float64)
+            if zk.shape != (m,) or rk.shape != (m, m):
+                raise ValueError(f"measurement {k} slot {j}: z must be ({m},) and R ({m}, {m})")
+            z[int(k), j], z_cov[int(k), j], has[int(k), j] = zk, rk, True
+    if slots is None:
+        z, z_cov, has = z[:, 0], z_cov[:, 0], has[:, 0]
+    stepped = has if slots is None else has.any(axis=1)
+    clone = stepped.copy() if clone_after is None else np.asarray(clone_after, bool)
     if clone.shape != (n - 1,):
         raise ValueError(f"clone_after must have shape ({n - 1},), got {clone.shape}")
     return RunInputs(
@@ -222,19 +246,21 @@ class RunOutputs(NamedTuple):
         states: `NominalState` with a leading (n,) axis, the estimate after step k.
         covariance_diag: (n, 24) diagonal of P after step k.
         pose_covariance: (n, 6, 6) covariance of `[δp, δθ]` after step k.
-        nis: (n,) NIS of step k's measurement (0 if none or unusable).
-        accepted: (n,) bool, whether step k's measurement was used.
-        innovations: (n, m) innovation of step k (0 if none or unusable).
-        status: (n,) int32 bit flags `IMU_SKIPPED | GATED | UNUSABLE`.
+        nis: (n,) NIS of step k's measurement (0 if none or unusable); (n, s) in the slotted
+            form.
+        accepted: (n,) bool, whether step k's measurement was used; (n, s) slotted.
+        innovations: (n, m) innovation of step k (0 if none or unusable); (n, s, m) slotted.
+        status: (n,) int32 bit flags `IMU_SKIPPED | GATED | UNUSABLE` (slotted: the OR over
+            the step's slots; `nis` / `accepted` tell the slots apart).
         final: the `FilterState` after the last step.
     """
 
     states: NominalState
     covariance_diag: Float[Array, "n 24"]
     pose_covariance: Float[Array, "n 6 6"]
-    nis: Float[Array, " n"]
-    accepted: Bool[Array, " n"]
-    innovations: Float[Array, "n m"]
+    nis: Float[Array, "n ..."]
+    accepted: Bool[Array, "n ..."]
+    innovations: Float[Array, "n ... m"]
     status: Int[Array, " n"]
     final: FilterState
 
@@ -597,11 +623,14 @@ def run(
     """The ESKF over n IMU samples as one `lax.scan` (DESIGN.md §5).
 
     Step k: `predict` with sample k over `dt[k]`; then, if `has_measurement[k]`, `update` with
-    `z[k]`, `z_cov[k]` (and `gate`); then, if `clone_after[k]`, `clone`.
+    `z[k]`, `z_cov[k]` (and `gate`); then, if `clone_after[k]`, `clone`. In the slotted form
+    (`has_measurement` (n, s)) the update is done for slots j = 0 .. s-1 in turn, each on the
+    state left by the previous one and gated on its own, all before the clone; s updates with
+    independent noise are the same as one stacked update (exactly so for a linear model).
 
     Args:
         params: `NoiseParams` (differentiable).
-        inputs: `RunInputs` (n steps, measurement size m = `model.dim`).
+        inputs: `RunInputs` (n steps, measurement size m = `model.dim`, one or s slots per step).
         initial: `FilterState` before step 0.
         model: measurement model (a pytree; its static fields are static under jit).
         gate: chi-square NIS threshold or None.
@@ -615,10 +644,13 @@ def run(
         differentiable w.r.t. `params` (and the inputs).
     """
     n = inputs.dt.shape[0]
+    slotted = jnp.ndim(inputs.has_measurement) == 2
+    s: tuple[int, ...] = (jnp.shape(inputs.has_measurement)[1],) if slotted else ()
     for name, arr, shape in (
         ("gyro", inputs.gyro, (n, 3)), ("accel", inputs.accel, (n, 3)),
-        ("z", inputs.z, (n, model.dim)), ("z_cov", inputs.z_cov, (n, model.dim, model.dim)),
-        ("has_measurement", inputs.has_measurement, (n,)),
+        ("z", inputs.z, (n, *s, model.dim)),
+        ("z_cov", inputs.z_cov, (n, *s, model.dim, model.dim)),
+        ("has_measurement", inputs.has_measurement, (n, *s)),
         ("clone_after", inputs.clone_after, (n,)),
     ):
         if jnp.shape(arr) != shape:
@@ -650,11 +682,22 @@ def run(
             )
             return fs, none, jnp.zeros((), jnp.int32)
 
-        # Most IMU steps carry no measurement: `cond` skips the update's work there (under
-        # `vmap` with a batched predicate it becomes a select, as before).
-        fs, info, code = lax.cond(
-            has, lambda fs: _update(fs, model, z, z_cov, gate, has), skip, fs
-        )
+        def measure(fs, z, z_cov, has):
+            # Most IMU steps carry no measurement: `cond` skips the update's work there (under
+            # `vmap` with a batched predicate it becomes a select, as before).
+            return lax.cond(has, lambda fs: _update(fs, model, z, z_cov, gate, has), skip, fs)
+
+        if slotted:
+            infos = []
+            code = jnp.zeros((), jnp.int32)
+            # Static loop: each slot is its own update on the state the previous one left.
+            for j in range(s[0]):
+                fs, info_j, code_j = measure(fs, z[j], z_cov[j], has[j])
+                infos.append(info_j)
+                code = code | code_j
+            info = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *infos)
+        else:
+            fs, info, code = measure(fs, z, z_cov, has)
         fs = lax.cond(jnp.asarray(do_clone, bool), clone, lambda fs: fs, fs)
         status = code | jnp.where(imu_ok, 0, IMU_SKIPPED).astype(jnp.int32)
         p = fs.covariance

@@ -482,3 +482,85 @@ def test_make_inputs_checks_timestamps_at_the_boundary():
         eskf.make_inputs(t, g, a, measurement_dim=3, measurements={5: (z, r)})
     with pytest.raises(ValueError, match="gyro and accel"):
         eskf.make_inputs(t, g[:4], a, measurement_dim=3)
+
+
+# --------------------------------------------------------------------------- measurement slots
+
+SLOT_N = 200  # 1 s of the traj1 IMU, a Position measurement every EVERY samples
+SLOT_RUN = _strong(jax.jit(lambda p, i, f, g: eskf.run(p, i, f, model=POS, gate=g)))
+
+
+def _slot_inputs(entries_of_step):
+    """Two-slot `make_inputs` over SLOT_N steps, Position measurements every EVERY-th step.
+
+    Every test uses two slots, so they all share SLOT_RUN's one compilation.
+    """
+    steps = [k for k in range(SLOT_N) if (k + 1) % EVERY == 0]
+    return eskf.make_inputs(
+        T[: SLOT_N + 1], np.asarray(IDEAL.gyro[: SLOT_N + 1]),
+        np.asarray(IDEAL.accel[: SLOT_N + 1]), measurement_dim=3,
+        measurements={k: entries_of_step(k) for k in steps}, slots=2,
+    )  # fmt: skip
+
+
+def test_two_slots_with_double_noise_equal_one_slot():
+    fs0 = eskf.initial_state(TRUTH0, jnp.full(18, 0.01))
+    r = 1e-4 * np.eye(3)
+    offset = np.array([0.003, -0.002, 0.001])  # a biased measurement moves the state visibly
+
+    def z(k):
+        return np.asarray(KIN.positions[k + 1]) + offset
+
+    one = SLOT_RUN(ADIS, _slot_inputs(lambda k: [(z(k), r), None]), fs0, OFF)
+    two_in = _slot_inputs(lambda k: [(z(k), 2 * r), (z(k), 2 * r)])
+    assert two_in.z.shape == (SLOT_N, 2, 3) and two_in.has_measurement.shape == (SLOT_N, 2)
+    two = SLOT_RUN(ADIS, two_in, fs0, OFF)
+    assert two.nis.shape == (SLOT_N, 2) and two.innovations.shape == (SLOT_N, 2, 3)
+    assert two.status.shape == (SLOT_N,)
+    assert int(jnp.sum(two.accepted)) == 2 * int(jnp.sum(one.accepted)) == 2 * (SLOT_N // EVERY)
+    assert not np.any(np.asarray(one.accepted[:, 1]))  # the empty slot is never used
+    # Information adds (2 (2R)⁻¹ = R⁻¹), so for this linear model the two sequential updates
+    # equal the single one up to the O(|δθ|²) difference of two resets and two rotation
+    # injections instead of one (|δθ| ~ 1e-4 rad here, so ~1e-8 relative) and round-off.
+    np.testing.assert_allclose(two.states.position, one.states.position, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(two.covariance_diag, one.covariance_diag, rtol=1e-6, atol=1e-15)
+
+
+def test_gated_slot_does_not_affect_the_other():
+    fs0 = eskf.initial_state(TRUTH0, jnp.full(18, 0.01))
+    r = 1e-4 * np.eye(3)
+    gate = np.asarray(metrics.chi2_ppf(0.999, 3.0))
+
+    def good(k):
+        return np.asarray(KIN.positions[k + 1]) + 0.002
+
+    bad = _slot_inputs(lambda k: [(good(k) + np.array([1.0, 0.0, 0.0]), r), (good(k), r)])
+    ref = _slot_inputs(lambda k: [None, (good(k), r)])
+    out = SLOT_RUN(ADIS, bad, fs0, gate)
+    expected = SLOT_RUN(ADIS, ref, fs0, gate)
+    has = np.asarray(bad.has_measurement[:, 0])
+    # 1 m off with σ ≤ 1.4 cm: the NIS is in the thousands, every outlier slot is gated.
+    assert not np.any(np.asarray(out.accepted[:, 0]))
+    assert np.all(np.asarray(out.nis[has, 0]) > gate)
+    assert np.all(np.asarray(out.accepted[has, 1]))
+    assert np.all((np.asarray(out.status[has]) & eskf.GATED) > 0)
+    # A gated update leaves the state exactly as it was: bit-identical to an empty slot.
+    for a, b in zip(out.states, expected.states, strict=True):
+        assert np.array_equal(a, b)
+    assert np.array_equal(out.covariance_diag, expected.covariance_diag)
+
+
+def test_make_inputs_slots_checks_entries():
+    t = np.arange(6) * 0.01
+    g = np.zeros((6, 3))
+    a = np.tile([0.0, 0.0, 9.81], (6, 1))
+    z, r = np.zeros(3), np.eye(3)
+    inputs = eskf.make_inputs(t, g, a, measurement_dim=3, slots=2,
+                              measurements={1: [None, (z, r)], 3: [(z, r)]})
+    assert np.asarray(inputs.has_measurement).tolist() == [
+        [False, False], [False, True], [False, False], [True, False], [False, False]]
+    assert np.asarray(inputs.clone_after).tolist() == [False, True, False, True, False]
+    with pytest.raises(ValueError, match="3 entries for 2 slots"):
+        eskf.make_inputs(t, g, a, measurement_dim=3, slots=2, measurements={1: [None] * 3})
+    with pytest.raises(ValueError, match="slots must be"):
+        eskf.make_inputs(t, g, a, measurement_dim=3, slots=0)
