@@ -6,9 +6,12 @@ Commands that exist today (`msjax --help` lists them):
 - `msjax eval REF EST`: evo-compatible ATE / RPE / KITTI drift of two trajectory files.
 - `msjax simulate NAME --out DIR`: render a synthetic grid sequence into an EuRoC/ASL folder.
 - `msjax montecarlo`: ESKF drift and consistency over many simulated runs in one `vmap`.
-
-`msjax run` (the full pipeline on the embedded synthetic sequence) arrives with the VIO
-pipeline; until then it is not listed rather than faked.
+- `msjax run`: the VIO pipeline (`msjax.vio.pipeline`): INS alone, VO alone and the EKF for
+  every camera configuration on the embedded synthetic sequence (default `traj1-none-empty`,
+  8 s at 640x480, rendered deterministically and cached), any grid sequence (`--sequence`) or an
+  EuRoC folder (`--euroc`); prints one table and writes TUM trajectories, PNG plots and
+  `summary.json` to `./msjax-out/` (`--out`). Compiled programs are kept in the msjax cache
+  (`<cache>/jax`), so a second run compiles little.
 """
 
 import argparse
@@ -123,6 +126,79 @@ def _simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+RUN_SEQUENCE = "traj1-none-empty"
+RUN_DURATION = 8.0  # seconds: the whole default run takes a few minutes on 2 cores
+
+
+def _config_list(values: list[str] | None) -> list[str] | None:
+    if not values:
+        return None
+    out: list[str] = []
+    for v in values:
+        out += [c.strip() for c in v.split(",") if c.strip()]
+    return out
+
+
+def _persistent_compilation_cache() -> None:
+    """Keep compiled XLA programs under the msjax cache (`<cache>/jax`), so that a second
+    `msjax run` skips most of the first one's compilation; not when `MSJAX_CACHE=off` or when
+    the user has set `jax_compilation_cache_dir` already."""
+    import jax
+
+    from msjax.data import synthetic
+
+    root = synthetic.cache_root()
+    if root is None or getattr(jax.config, "jax_compilation_cache_dir", None):
+        return
+    jax.config.update("jax_compilation_cache_dir", str(root / "jax"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import os
+
+    from msjax.data import euroc, synthetic
+    from msjax.vio import pipeline
+
+    if args.frames is not None and args.frames < 2:
+        raise SystemExit(f"msjax run: --frames must be >= 2, got {args.frames}")
+    if args.duration is not None and args.duration <= 0:
+        raise SystemExit(f"msjax run: --duration must be > 0, got {args.duration}")
+    configs = _config_list(args.config)
+    for c in configs or ():
+        if c not in pipeline.CONFIGS:
+            raise SystemExit(
+                f"msjax run: unknown --config {c!r}; valid: {', '.join(pipeline.CONFIGS)}"
+            )
+    if args.euroc is not None:
+        if not os.path.isdir(args.euroc):
+            raise SystemExit(f"msjax run: --euroc {args.euroc!r} is not a folder")
+        seq = euroc.read_sequence(args.euroc)
+        if seq.groundtruth is None or seq.imu is None:
+            raise SystemExit(f"msjax run: {args.euroc} needs imu0/ and ground truth")
+    else:
+        if args.sequence not in synthetic.GRID:
+            raise SystemExit(
+                f"msjax run: unknown sequence {args.sequence!r}; valid names: "
+                + ", ".join(synthetic.GRID)
+            )
+        duration = RUN_DURATION if args.duration is None else args.duration
+        seq = synthetic.sequence(
+            args.sequence, seed=args.seed, duration=duration, resolution=args.resolution
+        )
+    if configs is None:
+        configs = list(pipeline.available_configs(seq))
+    _persistent_compilation_cache()
+    result = pipeline.run_sequence(
+        seq, configs, frames=args.frames, seed=args.seed, progress=not args.quiet,
+        model=args.model,
+    )  # fmt: skip
+    print(pipeline.format_table(result))
+    written = pipeline.write_outputs(result, args.out, json_path=args.json)
+    print(f"wrote {len(written)} files to {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="msjax",
@@ -175,6 +251,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-cache", action="store_true", help="do not keep rendered frames cached")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_simulate)
+
+    p = sub.add_parser(
+        "run",
+        help="the VIO pipeline: INS, VO and EKF per camera configuration, scored against GT",
+        description="Runs INS alone, stereo VO alone and the error-state EKF (IMU + VO) for "
+        "every camera configuration (visible, thermal, multispectral, fourway, union) on a "
+        f"synthetic grid sequence (default {RUN_SEQUENCE}, {RUN_DURATION:g} s) or an EuRoC "
+        "folder, prints ATE / RPE / drift per method and configuration, and writes TUM "
+        "trajectories, PNG plots and summary.json to --out.",
+    )
+    p.add_argument("--sequence", default=RUN_SEQUENCE, help=f"grid name ({RUN_SEQUENCE})")
+    p.add_argument("--seed", type=int, default=0, help="sequence and RANSAC seed (0)")
+    p.add_argument("--euroc", default=None, help="run on this EuRoC/ASL folder instead")
+    p.add_argument(
+        "--config", action="append", default=None,
+        help="configuration(s), repeatable or comma-separated (default: all available)",
+    )  # fmt: skip
+    p.add_argument("--out", default="msjax-out", help="output folder (./msjax-out)")
+    p.add_argument("--json", default=None, help="also write the summary JSON here")
+    p.add_argument("--frames", type=int, default=None, help="use only the first N frames")
+    p.add_argument(
+        "--duration", type=float, default=None,
+        help=f"synthetic sequence length, seconds ({RUN_DURATION:g})",
+    )  # fmt: skip
+    p.add_argument(
+        "--resolution", type=_resolution, default=None,
+        help="synthetic visible WxH (640x480); thermal scales with it",
+    )  # fmt: skip
+    p.add_argument(
+        "--model", choices=("relative", "absolute"), default="relative",
+        help="EKF measurement: relative pose by cloning (default) or chained absolute pose",
+    )  # fmt: skip
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_run)
 
     from msjax import montecarlo
     from msjax.eval import command as eval_command

@@ -41,3 +41,47 @@ def test_bad_arguments_exit_nonzero(argv):
     with pytest.raises(SystemExit) as exc:
         cli.main(argv)
     assert exc.value.code not in (0, None)
+
+
+def test_run_help_and_bad_arguments(capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["run", "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    for option in ("--sequence", "--seed", "--euroc", "--config", "--out", "--json", "--frames"):
+        assert option in out
+    for argv, message in (
+        (["run", "--config", "visible,infrared"], "unknown --config 'infrared'"),
+        (["run", "--sequence", "traj9-none-empty"], "unknown sequence"),
+        (["run", "--frames", "1"], "--frames must be >= 2"),
+    ):
+        with pytest.raises(SystemExit, match=message):
+            cli.main(argv)
+
+
+@pytest.mark.slow  # compiles the VO back-end and the EKF (~1 min on 2 cores)
+def test_run_writes_table_trajectories_plots_and_json(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MSJAX_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "out"
+    argv = ["run", "--duration", "0.5", "--resolution", "320x240", "--frames", "6",
+            "--config", "visible", "--config", "thermal,union", "--out", str(out),
+            "--json", str(tmp_path / "s.json"), "--quiet"]
+    assert cli.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "traj1-none-empty (seed 0, 6 frames)" in text and "ATE rmse" in text
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary == json.loads((out / "summary.json").read_text())
+    assert set(summary) == {"sequence", "seed", "frames", "results"}
+    assert summary["sequence"] == "traj1-none-empty" and summary["frames"] == 6
+    assert set(summary["results"]) == {"visible", "thermal", "union"}
+    for by_method in summary["results"].values():
+        assert set(by_method) == {"ins", "vo", "ekf"}
+        for entry in by_method.values():
+            assert {"ate", "rpe", "drift_percent", "status"} <= set(entry)
+            assert entry["status"] == "ok" and "rmse" in entry["ate"]
+    names = {p.name for p in out.iterdir()}
+    assert {"groundtruth.tum", "ins.tum", "visible_vo.tum", "union_ekf.tum", "top_view.png",
+            "visible_top_view.png", "visible_errors.png", "summary.json"} <= names
+    from msjax.data import tum
+
+    assert tum.read_tum(out / "union_ekf.tum").num_poses == 6

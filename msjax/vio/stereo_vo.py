@@ -1,0 +1,188 @@
+"""Frame-to-frame stereo VO back-end: P3P-RANSAC, motion-only BA, camera motion + covariance.
+
+Given points triangulated in the (rectified, left) camera at frame k and their pixels in the
+same camera at k+1, `estimate_motion` finds `T_{k+1,k}` (`x_{k+1} = R x_k + t`) by
+`msjax.geometry.ransac.pnp_ransac`, refines it by `msjax.ba.motion_only.solve` on the RANSAC
+inliers (stereo residuals when the right pixels at k+1 are given), and returns the camera
+motion `T_{k,k+1} = T_{k+1,k}⁻¹` (DESIGN.md §7, thesis §3.2). Poses then compose as
+`T_{w,k+1} = T_{w,k} · T_{k,k+1}` (thesis eq. 38-39, corrected).
+
+Covariance: BA gives `Σ` of `δ` in `T_{k+1,k} = T̂ · Exp(δ)`. Then
+`T_{k,k+1} = Exp(-δ) · T̂⁻¹ = T̂⁻¹ · Exp(-Ad_{T̂} δ)`, so the motion's covariance (same right
+perturbation convention, `[rho, phi]`) is `Ad_{T̂} Σ Ad_{T̂}ᵀ` with
+`Ad_T = [[R, [t]x R], [0, R]]` (Barfoot 2017 eq. 7.48) — exact, no linearisation beyond BA's.
+
+Motion priors (thesis §3.2.2): with `dt` and `max_speed` (m/s) and/or `max_rate` (rad/s), a
+motion whose translation exceeds `max_speed · dt` or whose rotation angle exceeds
+`max_rate · dt` is rejected. Every failure gives the identity motion, `1e6 · I` covariance and
+a `VOStatus`, never NaN.
+"""
+
+import functools
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
+
+from msjax.ba import motion_only
+from msjax.ba.covariance import INVALID_VARIANCE
+from msjax.geometry import se3, so3
+from msjax.geometry.camera import PinholeCamera
+from msjax.geometry.ransac import RansacStatus, pnp_ransac
+
+
+class VOStatus(eqx.Enumeration):
+    """Outcome of `estimate_motion`; compare with `==`: `est.status == VOStatus.ok`."""
+
+    ok = ""
+    too_few_points = "Fewer valid correspondences than RANSAC needs."
+    ransac_failed = "P3P-RANSAC found no consensus (e.g. all matches are outliers)."
+    ba_failed = "Motion-only BA did not give a valid pose and covariance."
+    rejected_by_prior = "The motion exceeds the maximum speed or angular rate."
+
+
+class MotionEstimate(NamedTuple):
+    """Camera motion between frames k and k+1.
+
+    Attributes:
+        motion: `T_{k,k+1}`, the pose of the camera at k+1 in the camera frame at k
+            (`x_k = R x_{k+1} + t`), rotation (3, 3), translation (3,) in metres.
+        covariance: (6, 6) covariance of `δ = [rho, phi]` in `motion = motion_hat · Exp(δ)`.
+        num_inliers: BA inliers (0 when RANSAC failed).
+        status: `VOStatus`.
+    """
+
+    motion: se3.Pose
+    covariance: Float[Array, "6 6"]
+    num_inliers: Int[Array, ""]
+    status: VOStatus
+
+
+def adjoint(pose: se3.Pose) -> Float[Array, "6 6"]:
+    """`Ad_T = [[R, [t]x R], [0, R]]` on `[rho, phi]`: `T Exp(ξ) T⁻¹ = Exp(Ad_T ξ)`."""
+    r, t = pose.rotation, pose.translation
+    zero = jnp.zeros_like(r)
+    return jnp.concatenate(
+        [
+            jnp.concatenate([r, so3.hat(t) @ r], axis=-1),
+            jnp.concatenate([zero, r], axis=-1),
+        ],
+        axis=-2,
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("num_hypotheses", "robust"))
+def estimate_motion(
+    key: PRNGKeyArray,
+    points_k: Float[ArrayLike, "n 3"],
+    pixels_k1: Float[ArrayLike, "n 2"],
+    mask: Bool[ArrayLike, " n"],
+    camera: PinholeCamera,
+    *,
+    pixels_right_k1: Float[ArrayLike, "n 2"] | None = None,
+    mask_right: Bool[ArrayLike, " n"] | None = None,
+    baseline: Float[ArrayLike, ""] | None = None,
+    threshold_px: Float[ArrayLike, ""] = 2.0,
+    num_hypotheses: int = 128,
+    robust: str | None = "huber",
+    scale: Float[ArrayLike, ""] = 1.0,
+    max_speed: Float[ArrayLike, ""] | None = None,
+    max_rate: Float[ArrayLike, ""] | None = None,
+    dt: Float[ArrayLike, ""] | None = None,
+) -> MotionEstimate:
+    """Camera motion from frame k to k+1 by P3P-RANSAC and motion-only (stereo) BA.
+
+    Args:
+        key: PRNG key of the RANSAC samples.
+        points_k: (n, 3) points in the left camera frame at k, metres.
+        pixels_k1: (n, 2) their left pixels at k+1.
+        mask: (n,) which correspondences are real.
+        camera: rectified left intrinsics (scalars).
+        pixels_right_k1: (n, 2) right pixels at k+1 (rectified; only the column is used,
+            `u_R`), for stereo BA; None: mono BA on the left pixels.
+        mask_right: (n,) which right pixels are real (default: where `mask`).
+        baseline: rig baseline in metres (required with `pixels_right_k1`).
+        threshold_px: RANSAC inlier threshold, pixels.
+        num_hypotheses: RANSAC minimal samples (static).
+        robust, scale: BA kernel and pixel scale (see `motion_only.solve`).
+        max_speed, max_rate, dt: optional motion priors (m/s, rad/s, s); `dt` is required
+            with either.
+
+    Returns:
+        `MotionEstimate`; on failure identity motion, `1e6 · I` covariance and the status
+        (`too_few_points`, `ransac_failed`, `ba_failed`, `rejected_by_prior`). Batched with
+        `jax.vmap(..., in_axes=(0, 0, 0, 0, None))` (keyword arrays batched via `partial`
+        of a vmapped wrapper, or all positional through a lambda).
+    """
+    if (max_speed is not None or max_rate is not None) and dt is None:
+        raise ValueError("dt is required when max_speed or max_rate is given")
+    stereo = pixels_right_k1 is not None
+    if stereo and baseline is None:
+        raise ValueError("baseline is required with pixels_right_k1")
+    pk = jnp.asarray(points_k)
+    px = jnp.asarray(pixels_k1)
+    dtype = jnp.result_type(pk, px, float)
+    pk, px = pk.astype(dtype), px.astype(dtype)
+    m = jnp.asarray(mask, bool)
+    n = pk.shape[0]
+
+    rs = pnp_ransac(
+        key, pk, px, camera, m, num_hypotheses=num_hypotheses, threshold_px=threshold_px
+    )
+    inl = rs.inliers
+    if stereo:
+        pr = jnp.asarray(pixels_right_k1, dtype)
+        if pr.shape != (n, 2):
+            raise ValueError(f"pixels_right_k1 must be ({n}, 2), got {pr.shape}")
+        mr = m if mask_right is None else jnp.asarray(mask_right, bool) & m
+        obs = jnp.stack([px[:, 0], pr[:, 0], px[:, 1]], axis=-1)
+        ba = motion_only.solve(
+            rs.pose, pk, obs, inl, camera, stereo=True, baseline=baseline,
+            mask_right=mr & inl, robust=robust, scale=scale,
+        )  # fmt: skip
+    else:
+        ba = motion_only.solve(rs.pose, pk, px, inl, camera, robust=robust, scale=scale)
+
+    motion = se3.inverse(ba.pose)
+    ad = adjoint(ba.pose)
+    cov = ad @ ba.covariance @ ad.T
+    cov = 0.5 * (cov + cov.T)
+
+    ok_prior = jnp.asarray(True)
+    if max_speed is not None:
+        dist = jnp.sqrt(jnp.sum(motion.translation**2) + 1e-300)
+        ok_prior = ok_prior & (dist <= jnp.asarray(max_speed, dtype) * jnp.asarray(dt, dtype))
+    if max_rate is not None:
+        angle = jnp.sqrt(jnp.sum(so3.log(motion.rotation) ** 2) + 1e-300)
+        ok_prior = ok_prior & (angle <= jnp.asarray(max_rate, dtype) * jnp.asarray(dt, dtype))
+
+    status = VOStatus.where(ok_prior, VOStatus.ok, VOStatus.rejected_by_prior)  # type: ignore[arg-type]
+    status = VOStatus.where(
+        ba.status == motion_only.BAStatus.ok,
+        status,
+        VOStatus.ba_failed,  # type: ignore[arg-type]
+    )
+    status = VOStatus.where(
+        rs.status == RansacStatus.no_consensus,
+        VOStatus.ransac_failed,  # type: ignore[arg-type]
+        status,
+    )
+    status = VOStatus.where(
+        rs.status == RansacStatus.too_few_points,
+        VOStatus.too_few_points,  # type: ignore[arg-type]
+        status,
+    )
+    good = status == VOStatus.ok
+    good = good & jnp.all(jnp.isfinite(cov)) & jnp.all(jnp.isfinite(motion.translation))
+    ident = se3.identity((), dtype)
+    motion = jax.tree.map(lambda a, b: jnp.where(good, a, b), motion, ident)
+    cov = jnp.where(good, cov, INVALID_VARIANCE * jnp.eye(6, dtype=dtype))
+    ransac_ok = rs.status == RansacStatus.successful
+    return MotionEstimate(
+        motion=motion,
+        covariance=cov,
+        num_inliers=jnp.where(ransac_ok, ba.num_inliers, 0),
+        status=status,
+    )

@@ -1,0 +1,254 @@
+"""Tests of msjax.vio.pipeline: measurement conversion, composition, the EKF on simulated VO,
+the real front-end + back-end on tiny synthetic and EuRoC data, and failure handling.
+
+Compiled functions are shared: every EKF run of this module uses one sequence length (SIM's
+frames) and the pipeline's two-slot form, so `eskf.run` compiles once per measurement model.
+"""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from msjax.data import synthetic
+from msjax.data.sequence import CameraStream, LazyImages
+from msjax.filters import measurements
+from msjax.geometry import quaternion, se3, so3
+from msjax.vio import pipeline as pl
+
+SIGMA_VO = np.array([0.005, 0.005, 0.005, 1e-3, 1e-3, 1e-3])  # m, rad per frame pair
+
+
+@pytest.fixture(scope="module")
+def sim_sequence():
+    """3 s of traj1 (60 frames, 600 IMU samples); nothing is rendered (no images are read)."""
+    return synthetic.sequence("traj1-none-empty", duration=3.0, cache=False)
+
+
+def _matrix(pose: se3.Pose) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = np.asarray(pose.rotation), np.asarray(pose.translation)
+    return m
+
+
+def _random_spd(rng, sigmas):
+    a = rng.normal(size=(6, 6))
+    q, _ = np.linalg.qr(a)
+    c = q @ np.diag(rng.uniform(0.5, 1.5, 6)) @ q.T
+    d = np.diag(sigmas)
+    return d @ c @ d
+
+
+# --------------------------------------------------------------------------- conversion
+
+
+def test_body_measurement_is_the_conjugated_motion_and_its_covariance_is_calibrated(rng):
+    t_bc = synthetic.rig()["thermal_left"][3]
+    motion = se3.Pose(so3.exp(jnp.array([0.02, -0.05, 0.03])), jnp.array([0.1, -0.02, 0.4]))
+    cov = _random_spd(rng, [0.01, 0.01, 0.01, 0.01, 0.01, 0.01])
+    z, r = jax.jit(pl.body_measurement)(motion, cov, t_bc)
+    # The mean: T_b = T_bc T_c T_bc⁻¹ with 4x4 matrices (independent of se3).
+    tb = _matrix(t_bc) @ _matrix(motion) @ np.linalg.inv(_matrix(t_bc))
+    np.testing.assert_allclose(z[:3], tb[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(so3.exp(z[3:]), tb[:3, :3], atol=1e-12)
+    # Monte Carlo: δ ~ N(0, C), T_c = T̂_c Exp(δ), T_b = T_bc T_c T_bc⁻¹, and the residual
+    # z(δ) ⊖ ẑ in RelativePose's terms (translation difference, right rotation error).
+    n = 40000
+    deltas = rng.multivariate_normal(np.zeros(6), cov, size=n)
+    model = measurements.RelativePose()
+
+    @jax.jit
+    @jax.vmap
+    def residual(d):
+        tb_d = se3.compose(se3.compose(t_bc, se3.compose(motion, se3.exp(d))), se3.inverse(t_bc))
+        return model.residual(jnp.concatenate([tb_d.translation, so3.log(tb_d.rotation)]), z)
+
+    res = np.asarray(residual(deltas))
+    emp = np.cov(res.T)
+    scale = np.sqrt(np.outer(np.diag(r), np.diag(r)))
+    # Sampling error of a covariance entry ~ sqrt(2 / n) ≈ 0.7% of sqrt(R_ii R_jj); the
+    # first-order map adds O(|δ|) ≈ 1% relative (δ ~ 1e-2): 4% bounds both with margin.
+    np.testing.assert_array_less(np.abs(emp - np.asarray(r)) / scale, 0.04)
+    assert np.allclose(r, np.asarray(r).T) and np.all(np.linalg.eigvalsh(r) > 0)
+
+
+def test_compose_trajectory_matches_matrix_chain_and_fills_failures(rng):
+    start = se3.Pose(so3.exp(jnp.array([0.1, 0.2, -0.3])), jnp.array([1.0, 2.0, 0.5]))
+    zs = np.concatenate([rng.normal(0, 0.1, (5, 3)), rng.normal(0, 0.05, (5, 3))], axis=1)
+    poses = pl.compose_trajectory(start, zs)
+    m = _matrix(start)
+    np.testing.assert_allclose(poses.translation[0], m[:3, 3], atol=1e-12)
+    for k in range(5):
+        step = np.eye(4)
+        step[:3, :3], step[:3, 3] = np.asarray(so3.exp(zs[k, 3:])), zs[k, :3]
+        m = m @ step  # p_t = p_{t-1} + R_{t-1} T_vo, R_t = R_{t-1} R_vo
+        np.testing.assert_allclose(poses.translation[k + 1], m[:3, 3], atol=1e-12)
+        np.testing.assert_allclose(poses.rotation[k + 1], m[:3, :3], atol=1e-12)
+    ok = np.array([False, True, False, False, True])
+    filled = pl.fill_constant_velocity(zs, ok)
+    np.testing.assert_array_equal(filled[0], np.zeros(6))  # identity before any measurement
+    np.testing.assert_array_equal(filled[2], zs[1])
+    np.testing.assert_array_equal(filled[3], zs[1])
+    np.testing.assert_array_equal(filled[4], zs[4])
+
+
+# --------------------------------------------------------------------------- simulated VO
+
+
+def _true_motions(fr: pl.Frames) -> np.ndarray:
+    r = np.asarray(quaternion.to_matrix(fr.groundtruth.quaternions))
+    p = np.asarray(fr.groundtruth.positions)
+    dp = np.einsum("mji,mj->mi", r[:-1], p[1:] - p[:-1])
+    dr = np.einsum("mji,mjk->mik", r[:-1], r[1:])
+    return np.concatenate([dp, np.asarray(so3.log(dr))], axis=1)
+
+
+def _simulated_vo(fr, seed, *, fail=(), outlier=None):
+    """Noisy true body motions (SIGMA_VO) with failed pairs and one optional gross outlier."""
+    rng = np.random.default_rng(seed)
+    z = _true_motions(fr)
+    noise = rng.normal(size=z.shape) * SIGMA_VO
+    z = np.concatenate([z[:, :3] + noise[:, :3],
+                        np.asarray(so3.log(so3.exp(z[:, 3:]) @ so3.exp(noise[:, 3:])))], axis=1)
+    if outlier is not None:
+        z[outlier, :3] += 0.5  # 0.5 m off with σ = 5 mm: NIS ~ 3e4, far beyond the gate
+    ok = np.ones(z.shape[0], bool)
+    ok[list(fail)] = False
+    cov = np.broadcast_to(np.diag(SIGMA_VO**2), (z.shape[0], 6, 6))
+    return pl.from_body_motions(z, cov, ok)
+
+
+def test_simulated_vo_through_every_method_with_gating_skips_and_a_failure(sim_sequence):
+    fr = pl.prepare(sim_sequence, "visible_left")
+    assert fr.times.shape == (60,) and fr.imu_times.shape == (591,)
+    failed_pairs = range(20, 35)
+
+    def measure(config):
+        if config == "fourway":
+            raise RuntimeError("simulated front-end crash")
+        if config == "thermal":
+            return _simulated_vo(fr, 2, fail=failed_pairs, outlier=40)
+        return _simulated_vo(fr, 1)
+
+    out = pl.run_sequence(sim_sequence, ["visible", "thermal", "fourway", "union"],
+                          measure=measure, progress=False)
+    summary = {k: out[k] for k in ("sequence", "seed", "frames", "results")}
+    json.dumps(summary, allow_nan=False)  # plain JSON, no NaN
+    assert out["frames"] == 60 and set(out["results"]) == {"visible", "thermal", "fourway",
+                                                            "union"}
+    four = out["results"]["fourway"]
+    assert four["vo"]["status"] == four["ekf"]["status"] == (
+        "failed: RuntimeError: simulated front-end crash")
+    assert four["ins"]["status"] == "ok"
+    for config in ("visible", "thermal", "union"):
+        res = out["results"][config]
+        for method in pl.METHODS:
+            assert res[method]["status"] == "ok", (config, method)
+            assert set(res[method]["ate"]) >= {"rmse", "mean", "median", "max"}
+        for traj in out["trajectories"][config].values():
+            assert np.all(np.isfinite(traj.positions)) and traj.num_poses == 60
+    therm = out["results"]["thermal"]["ekf"]["counts"]
+    assert therm["skipped"] == [15] and therm["gated"] == [1] and therm["used"] == [59 - 16]
+    union = out["results"]["union"]["ekf"]["counts"]
+    assert union["used"] == [59, 59 - 16] and union["gated"] == [0, 1]
+    ate = {c: {m: out["results"][c][m]["ate"]["rmse"] for m in pl.METHODS}
+           for c in ("visible", "thermal", "union")}  # fmt: skip
+    # VO noise 5 mm / 0.06° per pair over 3 s: the VO random walk is ~2 cm; the INS alone with
+    # unknown biases drifts ~10 cm; the EKF fusing both must beat each of them on the
+    # fully measured "visible" VO, and fusing two VO sources must beat the thermal one alone.
+    assert ate["visible"]["ekf"] < min(ate["visible"]["vo"], ate["visible"]["ins"])
+    assert ate["union"]["ekf"] < ate["thermal"]["ekf"]
+
+
+def test_prepare_rejects_frames_off_the_imu_grid(sim_sequence):
+    cam = sim_sequence.cameras["visible_left"]
+    shifted = dataclasses.replace(cam, timestamps=cam.timestamps + 0.0021)
+    seq = dataclasses.replace(sim_sequence, cameras={**sim_sequence.cameras,
+                                                     "visible_left": shifted})
+    with pytest.raises(ValueError, match=r"frame 0 at .* has no IMU sample"):
+        pl.prepare(seq, "visible_left")
+    with pytest.raises(ValueError, match="frames must be >= 2"):
+        pl.prepare(sim_sequence, "visible_left", frames=1)
+    with pytest.raises(ValueError, match="unknown configuration"):
+        pl.run_sequence(sim_sequence, ["infrared"])
+
+
+def _blacked_out(seq, modality):
+    """`seq` with the cameras of `modality` replaced by all-zero images of the same size."""
+    cams = dict(seq.cameras)
+    for name, cam in seq.cameras.items():
+        if cam.modality == modality:
+            dtype = np.uint16 if modality == "thermal" else np.uint8
+            w, h = cam.resolution
+            zeros = LazyImages(lambda i, h=h, w=w, dtype=dtype: np.zeros((h, w), dtype),
+                               len(cam.images))  # fmt: skip
+            cams[name] = dataclasses.replace(cam, images=zeros)
+    assert isinstance(next(iter(cams.values())), CameraStream)
+    return dataclasses.replace(seq, cameras=cams)
+
+
+# --------------------------------------------------------------------------- real front-end
+
+
+@pytest.fixture(scope="module")
+def tiny_sequence(tmp_path_factory):
+    """1.5 s of traj1 at 320x240 (30 frames), rendered into a temporary cache."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("MSJAX_CACHE", str(tmp_path_factory.mktemp("cache")))
+    yield synthetic.sequence("traj1-none-empty", duration=1.5, resolution=(320, 240))
+    mp.undo()
+
+
+@pytest.mark.slow  # ~60 s on 2 cores, most of it the one compilation of the batched back-end
+def test_tiny_synthetic_sequence_every_configuration_and_blacked_out_thermal(tiny_sequence):
+    out = pl.run_sequence(tiny_sequence, pl.CONFIGS, progress=False)
+    assert out["frames"] == 30
+    for config in pl.CONFIGS:
+        res = out["results"][config]
+        assert [res[m]["status"] for m in pl.METHODS] == ["ok"] * 3, config
+        slots = res["vo"]["counts"]["slots"]
+        for slot in slots:
+            assert sum(slot["frontend_status"].values()) == sum(slot["vo_status"].values()) == 29
+        for traj in out["trajectories"][config].values():
+            assert np.all(np.isfinite(traj.positions)) and np.all(np.isfinite(traj.quaternions))
+    # The visible VO on clean 320x240 images: every pair measured, the VO within 2 cm of the
+    # ground truth over the 1.5 s (~0.8 m travelled; measured ~4 mm), the EKF likewise.
+    vis = out["results"]["visible"]
+    assert vis["vo"]["counts"]["slots"][0]["measured"] == 29
+    assert vis["vo"]["ate"]["rmse"] < 0.02 and vis["ekf"]["ate"]["rmse"] < 0.02
+
+    # A blacked-out thermal modality: statuses and skipped measurements, no exception, no NaN.
+    dark = pl.run_sequence(_blacked_out(tiny_sequence, "thermal"), ["thermal", "union"],
+                           progress=False)  # fmt: skip
+    therm = dark["results"]["thermal"]
+    assert therm["vo"]["counts"]["slots"][0]["frontend_status"] == {"blank_image": 29}
+    assert therm["ekf"]["counts"]["skipped"] == [29] and therm["ekf"]["counts"]["used"] == [0]
+    union = dark["results"]["union"]
+    assert union["ekf"]["counts"]["used"] == [29, 0]
+    for config in ("thermal", "union"):
+        for traj in dark["trajectories"][config].values():
+            assert np.all(np.isfinite(traj.positions))
+    # Without thermal measurements the union EKF is the visible EKF (the empty slot is skipped).
+    np.testing.assert_allclose(dark["trajectories"]["union"]["ekf"].positions,
+                               out["trajectories"]["visible"]["ekf"].positions, atol=1e-9)
+
+
+@pytest.mark.slow  # ~10 s after the back-end compilation above (EuRoC images, 752x480)
+def test_euroc_static_frames_give_less_than_a_centimetre_of_vo_motion(shared_data):
+    from msjax.data import euroc
+
+    seq = euroc.read_sequence(shared_data / "euroc_v101_stereo")
+    assert pl.available_configs(seq) == ("visible",)
+    out = pl.run_sequence(seq, ["visible", "thermal"], progress=False)
+    vis = out["results"]["visible"]
+    assert vis["vo"]["counts"]["slots"][0]["measured"] == 9
+    vo = out["trajectories"]["visible"]["vo"]
+    # The MAV is at rest (0.4 mm of ground-truth motion over the 10 frames): the VO's total
+    # frame-to-frame motion must stay below 1 cm (issue 5 acceptance).
+    steps = np.linalg.norm(np.diff(np.asarray(vo.positions), axis=0), axis=1)
+    assert steps.sum() < 0.01, steps
+    assert out["results"]["thermal"]["vo"]["status"].startswith("failed: ValueError")
+    assert vis["ekf"]["status"] == "ok"
