@@ -45,3 +45,30 @@ def write_results(name: str, payload: dict) -> pathlib.Path:
     path = RESULTS / f"{name}.json"
     path.write_text(json.dumps(payload, indent=2) + "\n")
     return path
+
+
+_BOOKKEEPING = ("parameter", "get-tuple-element", "constant", "tuple", "bitcast")
+
+
+def loop_kernels(compiled) -> dict[str, int]:
+    """Kernels per iteration of each `while` loop (a `lax.scan`) of a compiled XLA:CPU program.
+
+    Counts the instructions of every while-body computation in `compiled.as_text()` other than
+    bookkeeping (parameters, tuple access, constants, bitcasts): fusions, copies, dots,
+    custom calls, nested conditionals. XLA:CPU runs each as its own kernel, so a scan step
+    costs at least this many kernel dispatches; with `time_per_step / kernels` it says whether
+    a step is bound by dispatch (tens of ns per kernel) or by arithmetic. Returns
+    `{body name: kernel count}`.
+    """
+    import re
+
+    text = compiled.as_text()
+    bodies = set(re.findall(r"while\([^)]*\)[^\n]*?body=%?([\w.\-]+)", text))
+    counts: dict[str, int] = {}
+    for block in re.split(r"\n(?=%|ENTRY)", text):
+        name = re.match(r"%?([\w.\-]+)", block)
+        if not name or name.group(1) not in bodies:
+            continue
+        ops = re.findall(r"^\s+(?:ROOT\s+)?%\S+\s*=\s*\S+(?:\{[^}]*\})?\s+([\w\-]+)\(", block, re.M)
+        counts[name.group(1)] = sum(op not in _BOOKKEEPING for op in ops)
+    return counts

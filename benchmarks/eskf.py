@@ -18,8 +18,10 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import machine, write_results  # noqa: E402
+from _common import loop_kernels, machine, write_results  # noqa: E402
+from jax import lax  # noqa: E402
 
 from msjax import montecarlo  # noqa: E402
 from msjax.filters import eskf, measurements  # noqa: E402
@@ -111,6 +113,15 @@ def main() -> None:
     c1 = run1.lower(params, one_in, one_init).compile()
     results["compile_s"] = {"run": time.perf_counter() - t}
     results["msjax_us_per_step"] = 1e6 * _timed(c1, params, one_in, one_init) / n
+    # Profile: the step without updates (every `cond` skips), a scan doing only the dense
+    # covariance propagation F P Fᵀ + Q (24x24), and the kernels per step.
+    no_meas = one_in._replace(has_measurement=one_in.has_measurement & False)
+    results["msjax_us_per_step_predict_only"] = 1e6 * _timed(c1, params, no_meas, one_init) / n
+    f_mat = jnp.eye(24) + 1e-3 * jnp.ones((24, 24))
+    dense = jax.jit(lambda p0: lax.scan(
+        lambda c, _: (f_mat @ c @ f_mat.T + 1e-9 * jnp.eye(24), None), p0, None, length=n)[0])
+    results["dense_fpft_us_per_step"] = 1e6 * _timed(dense, jnp.eye(24)) / n
+    results["kernels_per_step"] = max(loop_kernels(c1).values())
     for name, fn, a in (
         ("predict", jax.jit(eskf.predict), (one_init, one_in.gyro[0], one_in.accel[0],
                                             one_in.dt[0], params)),
@@ -150,6 +161,9 @@ def main() -> None:
         print(f"{'msjax B=' + b + ', steps/s':<28}{v:>14.3g}")
     for b, v in shared_throughput.items():
         print(f"{'  shared schedule B=' + b:<28}{v:>14.3g}")
+    print(f"{'  of which predict only':<28}{results['msjax_us_per_step_predict_only']:>14.2f}")
+    print(f"{'  dense F P Fᵀ + Q alone':<28}{results['dense_fpft_us_per_step']:>14.2f}")
+    print(f"{'kernels per step':<28}{results['kernels_per_step']:>14d}")
     for k, v in results["compile_s"].items():
         print(f"{'compile ' + k + ', s':<28}{v:>14.2f}")
     out = write_results("eskf", results)

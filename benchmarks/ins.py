@@ -24,7 +24,7 @@ jax.config.update("jax_enable_x64", True)
 import gtsam  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import best_time, machine, write_results  # noqa: E402
+from _common import best_time, loop_kernels, machine, write_results  # noqa: E402
 from jax import lax  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
@@ -35,6 +35,7 @@ from msjax.filters.state import make_state  # noqa: E402
 
 DT = 0.005
 BATCH = 1024
+SCALING = (1, 8, 64, 256)
 
 
 def samples(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -167,13 +168,30 @@ def main():
     batch_rate = BATCH * n_batch / batched
     print(f"\nTarget INS >= 20x faster than GTSAM per sample (1 seq): reached {gtsam_ratio:.1f}x")
     print(f"Target >= 50 M samples/s batched: reached {batch_rate / 1e6:.1f} M samples/s")
+    kernels = max(loop_kernels(ins_c).values())
+    scaling = {}
+    for b in SCALING:
+        xs = jax.tree.map(lambda f, b=b: f[:b], (x0b, gb, ab, hb))
+        _, cb = compile_time(batched_fn, *xs)
+        scaling[b] = b * n_batch / best_time(lambda cb=cb, xs=xs: jax.block_until_ready(cb(*xs)),
+                                             repeats=repeats)
     print(
-        f"Profile: an empty lax.scan costs {floor * 1e9:.0f} ns per iteration on this backend; "
-        f"the Euler step adds {(base - floor) * 1e9:.0f} ns of serial scalar work (a 3x3 "
-        "rotation, one quaternion product and Exp) that XLA:CPU cannot vectorise within one "
-        "sequence. The batched rate (~2.5x the single-sequence rate on this loaded 2-core "
-        "machine) was not profiled further: the output traffic (152 B per sample) is far below "
-        "memory bandwidth, so the per-op cost of the vmapped body is the suspect."
+        f"Profile: the compiled Euler step is {kernels} XLA:CPU kernels per scan iteration "
+        f"(fusions and copies, `_common.loop_kernels`), {(base - floor) * 1e9 / kernels:.0f} ns "
+        f"each above the empty-scan floor of {floor * 1e9:.0f} ns. The 20x-GTSAM target is "
+        f"{gtsam_s / n_loop / 20 * 1e9:.0f} ns per sample, the cost of about "
+        f"{gtsam_s / n_loop / 20 / max(base / kernels, 1e-12):.1f} of these kernels: one "
+        "sequence is bound by per-kernel dispatch, not by arithmetic."
+    )
+    print("Batched throughput vs batch size (samples/s): " + ", ".join(
+        f"B={b}: {r:.3g}" for b, r in scaling.items()))
+    print(
+        f"  Per kernel the vmapped step costs {batched / n_batch / kernels * 1e9:.0f} ns at "
+        f"B={BATCH} ({batched / n_batch / kernels / BATCH * 1e9:.1f} ns per lane) against "
+        f"{base / kernels * 1e9:.0f} ns at B=1: batched, the time is the per-lane work inside "
+        "XLA:CPU's kernels (the step's Exp has a sqrt, sin and cos per lane), not dispatch. "
+        f"50 M samples/s needs {BATCH / 50e6 / kernels * 1e9:.0f} ns per kernel at B={BATCH} "
+        f"({1 / 50e6 / kernels * 1e9:.2f} ns per lane)."
     )
     out = {
         "machine": machine(gtsam="4.3 (wheel; GTSAM_TANGENT_PREINTEGRATION build)"),
@@ -186,6 +204,8 @@ def main():
         "gtsam_over_msjax": gtsam_ratio,
         "compile_s": compile_s,
         "empty_scan_ns_per_iteration": floor * 1e9,
+        "kernels_per_step": kernels,
+        "batched_samples_per_s_vs_batch": {str(b): r for b, r in scaling.items()},
         "pypose": "skipped: pypose not installed",
     }
     path = write_results("ins", out)
