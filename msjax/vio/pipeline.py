@@ -945,27 +945,40 @@ def _cell(value: float | None, fmt: str) -> str:
     return "-" if value is None else format(value, fmt)
 
 
+def _used(entry: Mapping[str, Any]) -> str:
+    """"measured/pairs" of each modality slot of a VO or EKF entry ("-" for INS)."""
+    slots = (entry.get("counts") or {}).get("slots")
+    if not slots:
+        return "-"
+    return "+".join(f"{slot['measured']}/{slot['pairs']}" for slot in slots)
+
+
 def format_table(result: Mapping[str, Any]) -> str:
-    """One text table: rows configuration x method; ATE RMSE, RPE, drift %, status."""
+    """One text table: rows configuration x method; ATE RMSE, RPE, drift %, VO pairs used, status.
+
+    "VO used" is, per modality, how many frame pairs gave a VO measurement out of all pairs
+    (the EKF row repeats its configuration's VO count; gating is in the JSON counts).
+    """
     head = ("config", "method", "ATE rmse (m)", "RPE (m/frame)", "RPE (deg/frame)", "drift %",
-            "status")  # fmt: skip
+            "VO used", "status")  # fmt: skip
     rows = []
     for config, by_method in result["results"].items():
         for method in METHODS:
             r = by_method[method]
             rpe = r.get("rpe") or {}
+            used = "-" if method == "ins" else _used(by_method["vo"])
             rows.append((
                 config, method, _cell(r["ate"] and r["ate"]["rmse"], ".4f"),
                 _cell(rpe.get("translation", {}).get("rmse"), ".5f"),
                 _cell(rpe.get("rotation_deg", {}).get("rmse"), ".4f"),
-                _cell(r.get("drift_percent"), ".2f"), r["status"],
+                _cell(r.get("drift_percent"), ".2f"), used, r["status"],
             ))  # fmt: skip
     widths = [max(len(h), *(len(row[i]) for row in rows)) if rows else len(h)
               for i, h in enumerate(head)]  # fmt: skip
 
     def line(cells):
         return "  ".join(
-            c.ljust(w) if i in (0, 1, 6) else c.rjust(w)
+            c.ljust(w) if i in (0, 1, 7) else c.rjust(w)
             for i, (c, w) in enumerate(zip(cells, widths, strict=True))
         ).rstrip()
 

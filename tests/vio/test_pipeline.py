@@ -252,3 +252,17 @@ def test_euroc_static_frames_give_less_than_a_centimetre_of_vo_motion(shared_dat
     assert steps.sum() < 0.01, steps
     assert out["results"]["thermal"]["vo"]["status"].startswith("failed: ValueError")
     assert vis["ekf"]["status"] == "ok"
+
+
+def test_format_table_shows_measured_pairs_per_modality():
+    entry = {"ate": {"rmse": 0.5}, "rpe": {"translation": {"rmse": 0.01},
+                                           "rotation_deg": {"rmse": 0.1}},
+             "drift_percent": 2.0, "status": "ok"}  # fmt: skip
+    counts = {"slots": [{"measured": 7, "pairs": 9}, {"measured": 0, "pairs": 9}]}
+    result = {"sequence": "s", "seed": 0, "frames": 10, "results": {"union": {
+        "ins": entry, "vo": {**entry, "counts": counts}, "ekf": {**entry, "counts": {}}}}}
+    lines = pl.format_table(result).splitlines()
+    assert "VO used" in lines[1]
+    ins, vo, ekf = lines[3:6]
+    assert ins.split()[-2:] == ["-", "ok"]
+    assert vo.split()[-2:] == ekf.split()[-2:] == ["7/9+0/9", "ok"]
