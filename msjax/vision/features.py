@@ -56,7 +56,8 @@ def _check_gray(image: np.ndarray, name: str) -> np.ndarray:
     return img
 
 
-def _check_points(points: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def check_points(points: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`points` as (N, 2) float64 and `mask` as (N,) bool, or a `ValueError` naming them."""
     p = np.asarray(points, dtype=np.float64)
     m = np.asarray(mask)
     if p.ndim != 2 or p.shape[1] != 2:
@@ -244,7 +245,7 @@ def describe(
         are 0.
     """
     img = _check_gray(image, "image")
-    p, m = _check_points(points, mask)
+    p, m = check_points(points, mask)
     if method not in ("hog", "sift"):
         raise ValueError(f"method must be 'hog' or 'sift', got {method!r}")
     if cell < 1:

@@ -13,6 +13,8 @@ Public names: `track`.
 import cv2
 import numpy as np
 
+from msjax.vision.features import check_points
+
 _CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.01)
 
 
@@ -78,14 +80,7 @@ def track(
     if a.shape != b.shape:
         raise ValueError(f"next_image shape {b.shape} differs from prev_image shape {a.shape}")
     _check_options(window, levels, fb_threshold)
-    p = np.asarray(points, dtype=np.float64)
-    m = np.asarray(mask)
-    if p.ndim != 2 or p.shape[1] != 2:
-        raise ValueError(f"points must have shape (N, 2), got {p.shape}")
-    if m.shape != (p.shape[0],) or m.dtype != np.bool_:
-        raise ValueError(
-            f"mask must be a bool array of shape ({p.shape[0]},), got {m.dtype} {m.shape}"
-        )
+    p, m = check_points(points, mask)
     if initial is not None and np.shape(initial) != p.shape:
         raise ValueError(f"initial must have shape {p.shape}, got {np.shape(initial)}")
     out = np.zeros_like(p)
