@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 from _common import machine, write_results  # noqa: E402
 
 from msjax.data import synthetic  # noqa: E402
-from msjax.vio import pipeline  # noqa: E402
+from msjax.vio import pipeline, report  # noqa: E402
 
 SINGLE = ("visible", "thermal")
 """The single modalities `union` is compared with (check 3)."""
@@ -125,7 +125,7 @@ def main() -> None:
         t1 = time.perf_counter()
         out = pipeline.run_sequence(seq, pipeline.CONFIGS, seed=args.seed, progress=False)
         t2 = time.perf_counter()
-        per_sequence[name] = {**pipeline.summary(out), "render_s": t1 - t0, "run_s": t2 - t1}
+        per_sequence[name] = {**report.summary(out), "render_s": t1 - t0, "run_s": t2 - t1}
         ekf = {c: _ate(r["ekf"]) for c, r in out["results"].items()}
         print(f"[{i + 1}/{len(names)}] {name}: render {t1 - t0:.0f} s, run {t2 - t1:.0f} s, "
               f"EKF ATE {ekf}", flush=True)  # fmt: skip

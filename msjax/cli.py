@@ -158,7 +158,7 @@ def _run(args: argparse.Namespace) -> int:
     import os
 
     from msjax.data import euroc, synthetic
-    from msjax.vio import pipeline
+    from msjax.vio import pipeline, report
 
     if args.frames is not None and args.frames < 2:
         raise SystemExit(f"msjax run: --frames must be >= 2, got {args.frames}")
@@ -193,8 +193,8 @@ def _run(args: argparse.Namespace) -> int:
         seq, configs, frames=args.frames, seed=args.seed, progress=not args.quiet,
         model=args.model,
     )  # fmt: skip
-    print(pipeline.format_table(result))
-    written = pipeline.write_outputs(result, args.out, json_path=args.json)
+    print(report.format_table(result))
+    written = report.write_outputs(result, args.out, json_path=args.json)
     print(f"wrote {len(written)} files to {args.out}")
     return 0
 

@@ -3,7 +3,7 @@
 Imports geometry, ba, filters, vision and data (STYLE.md "Layout"); DESIGN.md §7.
 """
 
-from msjax.vio import pipeline, stereo_vo
+from msjax.vio import pipeline, report, stereo_vo
 from msjax.vio.pipeline import CONFIGS, run_sequence
 from msjax.vio.stereo_vo import MotionEstimate, VOStatus, adjoint, estimate_motion
 
@@ -14,6 +14,7 @@ __all__ = [
     "adjoint",
     "estimate_motion",
     "pipeline",
+    "report",
     "run_sequence",
     "stereo_vo",
 ]

@@ -18,6 +18,7 @@ from msjax.data.sequence import CameraStream, LazyImages
 from msjax.filters import measurements
 from msjax.geometry import quaternion, se3, so3
 from msjax.vio import pipeline as pl
+from msjax.vio import report
 
 SIGMA_VO = np.array([0.005, 0.005, 0.005, 1e-3, 1e-3, 1e-3])  # m, rad per frame pair
 
@@ -261,7 +262,7 @@ def test_format_table_shows_measured_pairs_per_modality():
     counts = {"slots": [{"measured": 7, "pairs": 9}, {"measured": 0, "pairs": 9}]}
     result = {"sequence": "s", "seed": 0, "frames": 10, "results": {"union": {
         "ins": entry, "vo": {**entry, "counts": counts}, "ekf": {**entry, "counts": {}}}}}
-    lines = pl.format_table(result).splitlines()
+    lines = report.format_table(result).splitlines()
     assert "VO used" in lines[1]
     ins, vo, ekf = lines[3:6]
     assert ins.split()[-2:] == ["-", "ok"]
