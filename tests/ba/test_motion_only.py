@@ -164,6 +164,7 @@ def _tile(*arrays):
     return [np.broadcast_to(np.asarray(a), (DRAWS, *np.shape(a))) for a in arrays]
 
 
+@pytest.mark.slow  # compiles the jaxopt solver (~20 s on 2 cores)
 def test_jaxopt_backend_agrees():
     pw, obs = _observations(False, DRAWS, seed=9, outliers=N // 10)
     starts = _perturbed_starts(DRAWS, 10)
