@@ -15,7 +15,14 @@ from msjax.vision.multispectral import (
     link_fourway,
     match_cross_modal,
 )
-from msjax.vision.stereo import Rectifier, StereoMatches, match, refine, triangulate
+from msjax.vision.stereo import (
+    Rectifier,
+    StereoMatches,
+    match,
+    match_ncc,
+    refine,
+    triangulate,
+)
 from msjax.vision.thermal import is_blank, normalize
 from msjax.vision.tracking import track
 
@@ -37,6 +44,7 @@ __all__ = [
     "match",
     "match_cross_modal",
     "match_descriptors",
+    "match_ncc",
     "normalize",
     "refine",
     "track",

@@ -49,7 +49,8 @@ class Features(NamedTuple):
         return int(np.count_nonzero(self.mask))
 
 
-def _check_gray(image: np.ndarray, name: str) -> np.ndarray:
+def check_gray(image: np.ndarray, name: str) -> np.ndarray:
+    """`image` as a (H, W) uint8 array, or a `ValueError` naming it."""
     img = np.asarray(image)
     if img.ndim != 2 or img.dtype != np.uint8:
         raise ValueError(f"{name} must be a (H, W) uint8 image, got {img.dtype} {img.shape}")
@@ -107,7 +108,7 @@ def detect(
     Returns:
         points (N, 2) float64 `(u, v)` and mask (N,) bool. A blank image gives an all-False mask.
     """
-    img = _check_gray(image, "image")
+    img = check_gray(image, "image")
     if capacity < 1:
         raise ValueError(f"capacity must be >= 1, got {capacity}")
     if len(grid) != 2 or min(grid) < 1:
@@ -244,7 +245,7 @@ def describe(
         (N, 128) float32 with unit L2 norm; rows of masked-out points and of textureless patches
         are 0.
     """
-    img = _check_gray(image, "image")
+    img = check_gray(image, "image")
     p, m = check_points(points, mask)
     if method not in ("hog", "sift"):
         raise ValueError(f"method must be 'hog' or 'sift', got {method!r}")

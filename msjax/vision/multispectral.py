@@ -1,20 +1,25 @@
 """Cross-modal matching, four-way matching, and the per-configuration stereo VO front-end.
 
-Cross-modal descriptors: visible and thermal images of the same edge often have inverted
-contrast (a dark frame on a bright wall in visible, a warm object on a cool wall in LWIR), so
-matching across modalities uses polarity-invariant gradient histograms (orientations modulo pi,
-`features.describe(..., polarity_invariant=True)`), plus a geometric check: the epipolar band of
-a rectified cross-modal pair, a search radius around a predicted position, or a RANSAC
-homography for registered or distant views (`match_cross_modal`).
+Cross-modal matching: visible and thermal images of the same edge often have inverted contrast
+(a dark frame on a bright wall in visible, a warm object on a cool wall in LWIR), and corners
+detected independently in the two bands rarely coincide. Two tools serve:
+- For a rectified cross-modal pair (the "multispectral" stereo pair, the four-way link):
+  `stereo.match_ncc(..., absolute=True)` correlates each visible corner's window along the
+  thermal row with the absolute value of the zero-mean NCC, which matches inverted patches. On
+  the synthetic rig (traj1-none-empty, frame 3) it keeps 91 of 300 visible corners, 83 of them
+  within 1.5 px of the true disparity; the earlier descriptor matching of independently
+  detected corners kept 1 (14 % of visible corners had a thermal corner within 2 px).
+- For unrectified or registered images (TNO): polarity-invariant gradient histograms
+  (orientations modulo pi, `features.describe(..., polarity_invariant=True)`) with a search
+  radius and a RANSAC homography (`match_cross_modal`).
 
 Four-way matching (thesis chapter 3; section 4.1 discusses how it skews results): a feature
-counts only if it is matched in all four images, i.e. a visible stereo match (visible L/R) and a
-thermal stereo match (thermal L/R) that are linked between the two left images. The link
-predicts, for each visible stereo point X (triangulated in the rectified visible-left camera),
-its pixel in the rectified thermal-left image from the rig calibration, and accepts the thermal
-stereo match nearest in descriptor space among those within `link_radius` pixels of the
-prediction whose own triangulated depth agrees within `link_depth_tolerance` (relative); ratio
-and mutual checks as in stereo matching.
+counts only if it is found in all four images. Each visible stereo point X (triangulated in the
+rectified visible-left camera) predicts its disparity in the rectified cross-modal pair and in
+the rectified thermal pair; `link_fourway` accepts it when |NCC| finds the visible-left window
+in the thermal-left image within `link_radius` pixels of the predicted disparity, and the
+thermal-left window then correlates (signed NCC) with the thermal-right image within
+`link_radius` of the thermal pair's predicted disparity: three images agree with one depth.
 
 `Frontend(sequence, config).process(k)` turns the frame pair (k, k+1) into 3D-2D
 correspondences for the VO back-end (`msjax.vio.stereo_vo.estimate_motion`). What it outputs per
@@ -24,12 +29,12 @@ configuration (`CONFIGS`):
   their right pixels at k+1 (KLT in the right images, checked against the epipolar band).
   Thermal images are normalised (`thermal.normalize`) before anything else.
 - "multispectral": the cross-modal pair (visible_left, thermal_left) rectified to a common
-  camera (`stereo.Rectifier`, the Fusiello construction for the synthetic rig), matched with
-  polarity-invariant descriptors; the reference camera is the rectified visible_left, the
+  camera (`stereo.Rectifier`, the Fusiello construction for the synthetic rig), matched by
+  `stereo.match_ncc` with |NCC|; the reference camera is the rectified visible_left, the
   "right" camera the rectified thermal_left; tracking as above in each.
 - "fourway": the visible pair's output ("visible" above) restricted to the features that are
   also four-way matched: 3D from the visible pair, tracked in visible_left and visible_right;
-  the thermal pair only validates which features are kept.
+  the cross-modal and thermal pairs only validate which features are kept.
 The reference camera (`camera`, `baseline`, `body_from_camera`) is the rectified left camera of
 the visible pair ("visible", "fourway"), of the thermal pair ("thermal") or of the cross-modal
 pair ("multispectral").
@@ -157,71 +162,85 @@ def match_cross_modal(
 
 
 class FourWayLinks(NamedTuple):
-    """For each visible stereo match, the linked thermal stereo match.
+    """For each visible stereo match, its partners in the two thermal images.
 
     Attributes:
-        thermal_index: (N,) int64 row of the thermal stereo matches (0 where unlinked).
+        thermal_left: (N, 2) float64 pixels in the rectified thermal-left image (thermal pair).
+        thermal_right: (N, 2) float64 pixels in the rectified thermal-right image.
         mask: (N,) bool, four-way matched.
     """
 
-    thermal_index: np.ndarray
+    thermal_left: np.ndarray
+    thermal_right: np.ndarray
     mask: np.ndarray
+
+
+def _project(camera: PinholeCamera, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    # Pixels of camera-frame points and a mask of those in front.
+    fx, fy, cx, cy = (float(np.asarray(v)) for v in camera)
+    front = x[:, 2] > 1e-6
+    z = np.where(front, x[:, 2], 1.0)
+    return np.stack([fx * x[:, 0] / z + cx, fy * x[:, 1] / z + cy], axis=1), front
 
 
 def link_fourway(
     visible_points: np.ndarray,
     visible_mask: np.ndarray,
-    visible_descriptors: np.ndarray,
-    thermal_matches: stereo.StereoMatches,
-    thermal_points: np.ndarray,
-    thermal_mask: np.ndarray,
-    thermal_descriptors: np.ndarray,
-    thermal_from_visible: se3.Pose,
-    thermal_camera: PinholeCamera,
+    cross: tuple[np.ndarray, np.ndarray],
+    cross_rig: tuple[np.ndarray, PinholeCamera, float],
+    thermal: tuple[np.ndarray, np.ndarray],
+    thermal_rig: tuple[se3.Pose, np.ndarray, PinholeCamera, float],
     *,
     link_radius: float = 4.0,
-    link_depth_tolerance: float = 0.2,
-    ratio: float = 0.9,
+    window: int = 15,
+    min_score: float = 0.7,
 ) -> FourWayLinks:
-    """Link visible stereo points to thermal stereo points (the four-way matching, module note).
+    """Find each visible stereo point in both thermal images (the four-way matching, module note).
 
     Args:
         visible_points: (N, 3) triangulated in the rectified visible-left camera, metres.
         visible_mask: (N,) bool.
-        visible_descriptors: (N, 128) polarity-invariant descriptors at the visible-left pixels.
-        thermal_matches: (M) thermal stereo matches (rectified thermal pair).
-        thermal_points, thermal_mask: (M, 3), (M,) their triangulation in the rectified
-            thermal-left camera.
-        thermal_descriptors: (M, 128) polarity-invariant descriptors at the thermal-left pixels.
-        thermal_from_visible: `x_t = R x_v + t`, rectified visible-left to rectified
-            thermal-left camera.
-        thermal_camera: rectified thermal camera.
-        link_radius: pixels (thermal image) around the predicted position.
-        link_depth_tolerance: relative depth agreement of the two triangulations.
-        ratio: Lowe's ratio among the candidates.
+        cross: the rectified cross-modal pair (visible_left, thermal_left) images, uint8.
+        cross_rig: (`R` (3, 3) rectified-cross-left from rectified-visible-left axes (the same
+            optical centre), the cross pair's rectified camera, its baseline in metres).
+        thermal: the rectified thermal pair (left, right) images, uint8.
+        thermal_rig: (`thermal_from_visible` (`x_t = R x_v + t`, rectified visible-left to
+            rectified thermal-left), `R` (3, 3) rectified-thermal-left from rectified-cross-
+            right axes (both the thermal_left optical centre), the thermal pair's rectified
+            camera, its baseline in metres).
+        link_radius: pixels of disparity searched around the disparity each pair's geometry
+            predicts from the visible depth.
+        window, min_score: `stereo.match_ncc` window and least correlation.
 
     Returns:
         `FourWayLinks` (N).
     """
-    r = np.asarray(thermal_from_visible.rotation, np.float64)
-    t = np.asarray(thermal_from_visible.translation, np.float64)
-    xt = visible_points @ r.T + t
-    z = xt[:, 2]
-    front = visible_mask & (z > 1e-6)
-    zs = np.where(front, z, 1.0)
-    fx, fy, cx, cy = (float(np.asarray(v)) for v in thermal_camera)
-    pred = np.stack([fx * xt[:, 0] / zs + cx, fy * xt[:, 1] / zs + cy], axis=1)
-    diff = pred[:, None, :] - thermal_matches.left[None, :, :]
-    near = np.sum(diff * diff, axis=-1) < link_radius**2
-    zt = thermal_points[:, 2]
-    depth_ok = np.abs(zs[:, None] - zt[None, :]) <= link_depth_tolerance * np.maximum(
-        zt[None, :], 1e-6
-    )
-    allowed = near & depth_ok & front[:, None] & thermal_mask[None, :]
-    a = ft.Features(visible_points[:, :2], visible_descriptors, front)
-    b = ft.Features(thermal_matches.left, thermal_descriptors, thermal_mask)
-    index, valid, _ = ft.match_descriptors(a, b, allowed=allowed, ratio=ratio)
-    return FourWayLinks(index, valid)
+    pts, mask = ft.check_points(visible_points[:, :2], visible_mask)
+    xv = np.asarray(visible_points, np.float64)
+    r_cv, cam_c, base_c = cross_rig
+    x_c = xv @ np.asarray(r_cv).T
+    p_c, front = _project(cam_c, x_c)
+    mask = mask & front
+    d_c = float(cam_c.fx) * base_c / np.where(front, x_c[:, 2], 1.0)
+    # Cross-modal: |NCC| (inverted contrast), in a narrow window around the predicted disparity.
+    cm, _ = stereo.match_ncc(
+        cross[0], cross[1], p_c, mask, window=window, min_disparity=d_c - link_radius,
+        max_disparity=d_c + link_radius, min_score=min_score, ratio=None, absolute=True,
+    )  # fmt: skip
+    t_from_v, r_tc, cam_t, base_t = thermal_rig
+    # The matched thermal pixel, from the cross pair's rectification into the thermal pair's.
+    fx, fy, cx, cy = (float(np.asarray(v)) for v in cam_c)
+    ray = np.stack([(cm.right[:, 0] - cx) / fx, (cm.right[:, 1] - cy) / fy,
+                    np.ones(len(pts))], axis=1)  # fmt: skip
+    p_t, front_t = _project(cam_t, ray @ np.asarray(r_tc).T)
+    x_t = xv @ np.asarray(t_from_v.rotation).T + np.asarray(t_from_v.translation)
+    ok = cm.mask & front_t & (x_t[:, 2] > 1e-6)
+    d_t = float(cam_t.fx) * base_t / np.where(ok, x_t[:, 2], 1.0)
+    tm, _ = stereo.match_ncc(
+        thermal[0], thermal[1], p_t, ok, window=window, min_disparity=d_t - link_radius,
+        max_disparity=d_t + link_radius, min_score=min_score, ratio=None,
+    )  # fmt: skip
+    return FourWayLinks(tm.left, tm.right, tm.mask)
 
 
 def _gray(image: np.ndarray) -> np.ndarray:
@@ -268,7 +287,7 @@ class _Pair:
         n = o["capacity"]
         if f["blank"]:
             empty = ft.Features(np.zeros((n, 2)), np.zeros((n, 128), np.float32), np.zeros(n, bool))
-            fl = fr = empty
+            fl, fr = empty, None
         else:
             region_l = None if self.rect.identity else self.rect.valid_left
             region_r = None if self.rect.identity else self.rect.valid_right
@@ -277,20 +296,31 @@ class _Pair:
             kw = dict(grid=o["grid"], min_distance=o["min_distance"],
                       polarity_invariant=self.polarity)  # fmt: skip
             fl = ft.extract(f["left"], capacity=n, quality=q_l, region=region_l, **kw)
-            # Twice the corners on the right: corners are detected independently in the two
-            # images, and a denser right set more often holds the left corner's partner (on the
-            # synthetic visible pairs 2x raises the correct matches by about a quarter).
-            fr = ft.extract(f["right"], capacity=2 * n, quality=q_r, region=region_r, **kw)
-        m = stereo.match(fl, fr, band=o["band"], ratio=o["ratio"])
-        # Cross-modal pairs are refined on gradient magnitudes: intensity KLT cannot align a
-        # visible patch with a thermal one (different, even inverted, contrast).
-        m = stereo.refine(f["left"], f["right"], m, band=o["band"],
-                          polarity_invariant=self.polarity)  # fmt: skip
+            fr = None
+            if not self.polarity:
+                # Twice the corners on the right: corners are detected independently in the
+                # two images, and a denser right set more often holds the left corner's partner
+                # (on the synthetic visible pairs 2x raises the correct matches by a quarter).
+                fr = ft.extract(f["right"], capacity=2 * n, quality=q_r, region=region_r, **kw)
+        fx, base = float(self.rect.camera.fx), self.rect.baseline
+        if self.polarity:
+            # Cross-modal: correlate along the row instead of matching right corners (module
+            # note of `stereo`), over the disparities of the depth limits.
+            m, _ = stereo.match_ncc(
+                f["left"], f["right"], fl.points, fl.mask, window=o["ncc_window"],
+                min_disparity=fx * base / o["max_depth"], max_disparity=fx * base / o["min_depth"],
+                min_score=o["ncc_score"], absolute=True,
+            )  # fmt: skip
+        elif fr is None:
+            m = stereo.StereoMatches(np.zeros((n, 2)), np.zeros((n, 2)), np.zeros(n, bool))
+        else:
+            m = stereo.match(fl, fr, band=o["band"], ratio=o["ratio"])
+            m = stereo.refine(f["left"], f["right"], m, band=o["band"])
         pts, ok = stereo.triangulate(
             m, self.rect.camera, self.rect.baseline, min_depth=o["min_depth"],
             max_depth=o["max_depth"],
         )  # fmt: skip
-        f.update(features=fl, features_right=fr, matches=m, points=pts, points_mask=ok)
+        f.update(features=fl, matches=m, points=pts, points_mask=ok)
 
 
 class Frontend:
@@ -324,7 +354,8 @@ class Frontend:
         max_depth: float = 50.0,
         thermal_method: str = "agc",
         link_radius: float = 4.0,
-        link_depth_tolerance: float = 0.2,
+        ncc_window: int = 15,
+        ncc_score: float = 0.7,
     ):
         """Build rectification maps and options.
 
@@ -340,7 +371,9 @@ class Frontend:
             window, levels, fb_threshold: `tracking.track` options.
             min_depth, max_depth: `stereo.triangulate` limits, metres.
             thermal_method: `thermal.normalize` method.
-            link_radius, link_depth_tolerance: `link_fourway` options.
+            link_radius: `link_fourway`'s disparity search radius, pixels.
+            ncc_window, ncc_score: `stereo.match_ncc` window and least |NCC| of cross-modal
+                matches ("multispectral" pair and the "fourway" link).
         """
         if not isinstance(sequence, Sequence):
             raise ValueError(
@@ -370,23 +403,29 @@ class Frontend:
             thermal_quality=thermal_quality, min_distance=min_distance,
             band=band, ratio=ratio, window=window, levels=levels, fb_threshold=fb_threshold,
             min_depth=min_depth, max_depth=max_depth, thermal_method=thermal_method,
+            ncc_window=int(ncc_window), ncc_score=float(ncc_score),
         )  # fmt: skip
-        self._link = dict(link_radius=link_radius, link_depth_tolerance=link_depth_tolerance)
+        self._link = dict(link_radius=link_radius, window=int(ncc_window), min_score=ncc_score)
         main = "visible" if config == "fourway" else config
         left, right = sequence.stereo_pairs[main]
         self._main = _Pair(sequence, left, right, config == "multispectral", self._opt)
         self._thermal: _Pair | None = None
+        self._cross: _Pair | None = None
         if config == "fourway":
             tl, tr = sequence.stereo_pairs["thermal"]
-            # Within the thermal pair, ordinary descriptors; the link computes polarity-
-            # invariant ones at both left images.
             self._thermal = _Pair(sequence, tl, tr, False, self._opt)
+            self._cross = _Pair(sequence, left, tl, True, self._opt)
+            rv, rt, rc = self._main.rect, self._thermal.rect, self._cross.rect
+            # All three rectifications rotate the original cameras about their centres.
+            r_cv = rc.rect_from_left @ rv.rect_from_left.T
+            r_tc = rt.rect_from_left @ rc.rect_from_right.T
             # rectified thermal-left from rectified visible-left, through the body frame.
-            bv = self._main.rect.body_from_rectified_left
-            bt = self._thermal.rect.body_from_rectified_left
-            rv, tv = np.asarray(bv.rotation), np.asarray(bv.translation)
-            rt, tt = np.asarray(bt.rotation), np.asarray(bt.translation)
-            self._thermal_from_visible = se3.Pose(rt.T @ rv, rt.T @ (tv - tt))
+            bv, bt = rv.body_from_rectified_left, rt.body_from_rectified_left
+            r_bv, t_bv = np.asarray(bv.rotation), np.asarray(bv.translation)
+            r_bt, t_bt = np.asarray(bt.rotation), np.asarray(bt.translation)
+            t_from_v = se3.Pose(r_bt.T @ r_bv, r_bt.T @ (t_bv - t_bt))
+            self._rigs = ((r_cv, rc.camera, rc.baseline),
+                          (t_from_v, r_tc, rt.camera, rt.baseline))  # fmt: skip
         self.camera = self._main.rect.camera
         self.baseline = self._main.rect.baseline
         self.body_from_camera = self._main.rect.body_from_rectified_left
@@ -418,18 +457,15 @@ class Frontend:
         if counts["triangulated"] == 0:
             return self._empty(FrontendStatus.NO_STEREO_MATCHES, counts)
         keep = f0["points_mask"].copy()
-        if self._thermal is not None:
-            t0 = self._thermal.frame(k, features=True)
+        if self._thermal is not None and self._cross is not None:
+            t0 = self._thermal.frame(k, features=False)
             t1 = self._thermal.frame(k + 1, features=False)
             if t0["blank"] or t1["blank"]:
                 return self._empty(FrontendStatus.BLANK_IMAGE, counts)
-            # Cross-modal link: polarity-invariant descriptors at both left points.
-            dv = ft.describe(f0["left"], f0["matches"].left, keep, polarity_invariant=True)
-            tm = t0["matches"]
-            dt = ft.describe(t0["left"], tm.left, t0["points_mask"], polarity_invariant=True)
+            c0 = self._cross.frame(k, features=False)
             links = link_fourway(
-                f0["points"], keep, dv, tm, t0["points"], t0["points_mask"], dt,
-                self._thermal_from_visible, self._thermal.rect.camera, **self._link,
+                f0["points"], keep, (c0["left"], c0["right"]), self._rigs[0],
+                (t0["left"], t0["right"]), self._rigs[1], **self._link,
             )  # fmt: skip
             keep &= links.mask
             counts["cross_modal"] = int(np.count_nonzero(keep))

@@ -29,7 +29,16 @@ Lowe's ratio test and the left-right (mutual) check, kept if its disparity lies 
 `[min_disparity, max_disparity]`. Triangulation: `Z = f b / d`, `X = (u_l - c_x) Z / f_x`,
 `Y = (v_l - c_y) Z / f_y` (thesis eq. 1).
 
-Public names: `Rectifier`, `StereoMatches`, `match`, `refine`, `triangulate`.
+Dense epipolar matching (`match_ncc`): for each left corner, the right pixel on the same row
+whose window best correlates with the corner's window (zero-mean normalised cross-correlation,
+`cv2.matchTemplate`), with a score threshold, a uniqueness (ratio) test against the best peak
+elsewhere on the line, a right-to-left back-check and a parabolic sub-pixel fit. It needs no
+corner in the right image. For a cross-modal pair, corners detected independently in the two
+bands rarely coincide (on the synthetic rig 14 % of the visible corners have a thermal corner
+within 2 px of their partner), while printed texture is inverted but present in LWIR; the
+absolute value of the correlation (`absolute=True`) matches such inverted patches.
+
+Public names: `Rectifier`, `StereoMatches`, `match`, `match_ncc`, `refine`, `triangulate`.
 """
 
 from typing import NamedTuple
@@ -40,7 +49,7 @@ import numpy as np
 from msjax.data.sequence import CameraStream, Sequence
 from msjax.geometry import se3
 from msjax.geometry.camera import PinholeCamera
-from msjax.vision.features import Features, match_descriptors
+from msjax.vision.features import Features, check_gray, check_points, match_descriptors
 
 _METHODS = ("auto", "opencv", "fusiello")
 
@@ -361,6 +370,128 @@ def refine(
     return StereoMatches(
         np.where(ok[:, None], matches.left, 0.0), np.where(ok[:, None], right, 0.0), ok
     )
+
+
+def _line_scores(
+    image: np.ndarray, template: np.ndarray, row: int, lo: int, hi: int, absolute: bool
+) -> np.ndarray:
+    # Scores of `template` centred at columns lo..hi of `row` (both inside the image).
+    h = template.shape[0] // 2
+    strip = image[row - h : row + h + 1, lo - h : hi + h + 1]
+    s = cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED)[0]
+    # A textureless stretch of the line (black border, blank wall) has zero variance; OpenCV
+    # then returns 1 or NaN, which must not win.
+    win = cv2.boxFilter(strip * strip, -1, (template.shape[1], template.shape[0]),
+                        normalize=True, borderType=cv2.BORDER_ISOLATED)  # fmt: skip
+    mean = cv2.boxFilter(strip, -1, (template.shape[1], template.shape[0]), normalize=True,
+                         borderType=cv2.BORDER_ISOLATED)  # fmt: skip
+    var = (win - mean * mean)[h, h : h + s.shape[0]]
+    s = np.where(np.isfinite(s) & (var > 1.0), s, 0.0)
+    return np.abs(s) if absolute else s
+
+
+def _peak(s: np.ndarray, exclude: int) -> tuple[int, float, float, float]:
+    # Best index, its score, the best score farther than `exclude` from it, sub-pixel offset.
+    j = int(np.argmax(s))
+    best = float(s[j])
+    rest = np.concatenate([s[: max(0, j - exclude)], s[j + exclude + 1 :]])
+    second = float(rest.max()) if rest.size else 0.0
+    off = 0.0
+    if 0 < j < len(s) - 1:
+        den = s[j - 1] - 2.0 * s[j] + s[j + 1]
+        if den < 0.0:
+            off = float(np.clip(0.5 * (s[j - 1] - s[j + 1]) / den, -0.5, 0.5))
+    return j, best, second, off
+
+
+def match_ncc(
+    left_image: np.ndarray,
+    right_image: np.ndarray,
+    points: np.ndarray,
+    mask: np.ndarray,
+    *,
+    window: int = 15,
+    min_disparity: float | np.ndarray = 0.5,
+    max_disparity: float | np.ndarray | None = None,
+    min_score: float = 0.7,
+    ratio: float | None = 0.95,
+    absolute: bool = False,
+    max_backcheck: float | None = 1.0,
+) -> tuple[StereoMatches, np.ndarray]:
+    """Right partners of left corners by correlation along the epipolar row (module note).
+
+    Args:
+        left_image, right_image: (H, W) uint8 rectified images.
+        points: (N, 2) left pixels `(u, v)`; mask: (N,) bool.
+        window: odd correlation window width, pixels.
+        min_disparity, max_disparity: the searched disparities `d = u_l - u_r`, pixels, scalars
+            or (N,) per point (e.g. a window around a predicted disparity); `None`: up to the
+            left image border.
+        min_score: least correlation of the winner (in [-1, 1]; its absolute value with
+            `absolute`). On the synthetic cross-modal pair 0.7 keeps about a third of the
+            visible corners, of which about 90 % lie within 1.5 px of the truth.
+        ratio: the best score elsewhere on the row (more than 3 px away) must stay below
+            `ratio` x the winner's (repeated texture); `None`: no test.
+        absolute: rank by |NCC| (contrast inverted between the images, cross-modal pairs).
+        max_backcheck: the right window searched back along the left row must land within
+            this many pixels of the corner; `None`: no back-check.
+
+    Returns:
+        (`StereoMatches` of capacity N with sub-pixel right pixels, scores (N,) float64, 0 for
+        rejected rows).
+    """
+    left = check_gray(left_image, "left_image").astype(np.float32)
+    right = check_gray(right_image, "right_image").astype(np.float32)
+    pts, m = check_points(points, mask)
+    if window < 3 or window % 2 == 0:
+        raise ValueError(f"window must be an odd integer >= 3, got {window}")
+    n = len(pts)
+    lo_d = np.broadcast_to(np.asarray(min_disparity, np.float64), (n,))
+    h = window // 2
+    height, width = left.shape
+    hi_d = np.broadcast_to(
+        np.minimum(np.asarray(width if max_disparity is None else max_disparity, np.float64),
+                   float(width)),
+        (n,),
+    )  # fmt: skip
+    out = np.zeros((n, 2))
+    score = np.zeros(n)
+    ok = np.zeros(n, bool)
+    for i in np.flatnonzero(m):
+        u, v = int(round(pts[i, 0])), int(round(pts[i, 1]))
+        if not (h <= v < height - h and h <= u < width - h):
+            continue
+        lo = max(h, int(np.ceil(u - hi_d[i])))
+        hi = min(width - h - 1, int(np.floor(u - lo_d[i])))
+        if hi - lo < 2:
+            continue
+        template = left[v - h : v + h + 1, u - h : u + h + 1]
+        if float(template.std()) < 1.0:
+            continue
+        s = _line_scores(right, template, v, lo, hi, absolute)
+        j, best, second, off = _peak(s, 3)
+        # A maximum at either end of the searched range is not a peak: the true one may lie
+        # outside it.
+        if not 0 < j < len(s) - 1 or best < min_score:
+            continue
+        if ratio is not None and second >= ratio * best:
+            continue
+        ur = lo + j
+        if max_backcheck is not None:
+            back_t = right[v - h : v + h + 1, ur - h : ur + h + 1]
+            blo = max(h, int(np.ceil(ur + lo_d[i])))
+            bhi = min(width - h - 1, int(np.floor(ur + hi_d[i])))
+            if bhi - blo < 2 or float(back_t.std()) < 1.0:
+                continue
+            jb, *_ = _peak(_line_scores(left, back_t, v, blo, bhi, absolute), 3)
+            if abs(blo + jb - u) > max_backcheck:
+                continue
+        # The corner's own sub-pixel offset carries over to the right pixel.
+        out[i] = (ur + off + (pts[i, 0] - u), pts[i, 1])
+        score[i] = best
+        ok[i] = True
+    left_out = np.where(ok[:, None], pts, 0.0)
+    return StereoMatches(left_out, np.where(ok[:, None], out, 0.0), ok), score
 
 
 def triangulate(

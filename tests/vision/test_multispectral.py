@@ -51,17 +51,16 @@ def test_frontend_recovers_exact_geometry(plane, config):
         assert out.counts["valid"] >= 80, out.counts
         plane_err, pix1, pix1_r = _ground_truth(fe, out, k)
         # Depth from disparity: a 0.1 px disparity error is 0.3-1 % of depth on these baselines
-        # (disparities 10-25 px); cross-modal corners are located independently in visible
-        # and thermal (no KLT refinement), so allow 3 % there for 90 % of the points.
-        tol = 0.03 if config == "multispectral" else 0.01
-        assert np.quantile(np.abs(plane_err) / DEPTH, 0.9) < tol
+        # (disparities 10-25 px); every configuration measures 0.2-0.3 % here (the cross-modal
+        # pair by |NCC| with a parabolic sub-pixel peak).
+        assert np.quantile(np.abs(plane_err) / DEPTH, 0.9) < 0.01
         # KLT on a blurred texture: well below a pixel for nearly all tracks.
         err = np.linalg.norm(out.pixels[out.mask] - pix1, axis=1)
         assert np.quantile(err, 0.95) < 0.5
         err_r = np.linalg.norm(out.pixels_right[out.mask] - pix1_r, axis=1)[
             out.mask_right[out.mask]
         ]
-        assert np.quantile(err_r, 0.9) < (2.0 if config == "multispectral" else 0.5)
+        assert np.quantile(err_r, 0.9) < 0.5
 
 
 def test_frontend_attributes(plane):

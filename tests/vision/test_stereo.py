@@ -1,5 +1,6 @@
 """Tests of msjax/vision/stereo.py: rectification, epipolar matching, triangulation."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -146,6 +147,64 @@ def test_rendered_synthetic_depth(tmp_path, monkeypatch):
     # Sub-pixel disparities of 4-25 px at 320x240: a few % for most points; corners on depth
     # edges read the ground truth of the wrong surface, hence the quantile.
     assert np.median(rel) < 0.03 and np.quantile(rel, 0.8) < 0.08
+
+
+def _shifted_pair(shift: float):
+    """A blurred random-block image and the same image moved left by `shift` px (sub-pixel)."""
+    rng = np.random.default_rng(3)
+    blocks = rng.integers(20, 236, size=(24, 32)).astype(np.uint8)
+    img = cv2.GaussianBlur(cv2.resize(blocks, (320, 240), interpolation=cv2.INTER_NEAREST),
+                           (0, 0), 1.5)  # fmt: skip
+    warp = np.array([[1.0, 0.0, -shift], [0.0, 1.0, 0.0]])
+    right = cv2.warpAffine(img, warp, (320, 240), flags=cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REFLECT)  # fmt: skip
+    return img, right
+
+
+def test_match_ncc_recovers_subpixel_disparity_and_inverted_contrast():
+    left, right = _shifted_pair(12.3)
+    f = ft.extract(left, capacity=100)
+    m, score = stereo.match_ncc(left, right, f.points, f.mask, max_disparity=40.0)
+    assert m.num_valid >= 40
+    d = m.left[m.mask, 0] - m.right[m.mask, 0]
+    # Parabolic peak on a 1.5-px-blurred texture: the bias is a few hundredths of a pixel.
+    np.testing.assert_allclose(np.median(d), 12.3, atol=0.05)
+    assert np.quantile(np.abs(d - 12.3), 0.9) < 0.15
+    assert np.all(score[m.mask] >= 0.7) and not score[~m.mask].any()
+    assert np.all(m.left[m.mask, 1] == m.right[m.mask, 1])
+    # Inverted contrast (a cross-modal pair): only |NCC| finds the partners.
+    inverted = (255 - right).astype(np.uint8)
+    signed, _ = stereo.match_ncc(left, inverted, f.points, f.mask, max_disparity=40.0)
+    absolute, _ = stereo.match_ncc(left, inverted, f.points, f.mask, max_disparity=40.0,
+                                   absolute=True)  # fmt: skip
+    # Signed NCC still finds look-alike edges elsewhere on the row, never the partner.
+    d_signed = signed.left[signed.mask, 0] - signed.right[signed.mask, 0]
+    assert not np.any(np.abs(d_signed - 12.3) < 1.0)
+    # NCC(left, 255 - right) = -NCC(left, right) exactly, so |NCC| keeps the same peaks; its
+    # uniqueness test also sees the inverted look-alikes, so it keeps a subset (most of them).
+    assert not np.any(absolute.mask & ~m.mask)
+    assert absolute.num_valid >= 0.8 * m.num_valid
+    np.testing.assert_allclose(absolute.right[absolute.mask], m.right[absolute.mask], atol=1e-6)
+
+
+def test_match_ncc_windows_textureless_and_bad_arguments():
+    left, right = _shifted_pair(12.3)
+    f = ft.extract(left, capacity=60)
+    # A per-point disparity window that excludes the truth leaves nothing at a true peak:
+    # the winner sits at the window's edge and is not a peak, or fails the back-check.
+    lo = np.full(len(f.points), 20.0)
+    m, _ = stereo.match_ncc(left, right, f.points, f.mask, min_disparity=lo, max_disparity=lo + 8)
+    assert m.num_valid <= 2
+    m, _ = stereo.match_ncc(left, right, f.points, f.mask, min_disparity=10.0, max_disparity=15.0,
+                            ratio=None)  # fmt: skip
+    assert m.num_valid >= 40
+    flat = np.full_like(left, 128)
+    m, score = stereo.match_ncc(left, flat, f.points, f.mask, max_disparity=40.0)
+    assert m.num_valid == 0 and not m.right.any() and not score.any()
+    with pytest.raises(ValueError, match="window"):
+        stereo.match_ncc(left, right, f.points, f.mask, window=4)
+    with pytest.raises(ValueError, match="right_image"):
+        stereo.match_ncc(left, right.astype(np.float32), f.points, f.mask)
 
 
 def test_bad_arguments(plane):
