@@ -4,7 +4,7 @@ On the synthetic `traj1-none-empty` sequence (rendered first and cached, so rend
 timed; the front-end does read the cached PNGs, as `msjax run` does), for each configuration:
 
 - front-end (OpenCV, `vision.Frontend.process` over all frame pairs) frames/s;
-- back-end (`stereo_vo.estimate_motion` vmapped over chunks of `pipeline.BATCH` pairs, plus the
+- back-end (`stereo_vo.estimate_motion` vmapped over chunks of `visual.BATCH` pairs, plus the
   body-frame conversion) frames/s, warm (after its compilation);
 - EKF (`eskf.run` over the IMU samples with the VO measurements) frames/s, warm;
 - total = pairs / (front-end + back-end + EKF) seconds.
@@ -29,11 +29,11 @@ jax.config.update("jax_enable_x64", True)
 from _common import machine, write_results  # noqa: E402
 
 from msjax.data import synthetic  # noqa: E402
-from msjax.vio import pipeline  # noqa: E402
+from msjax.vio import pipeline, visual  # noqa: E402
 
 
 def _stage_times(seq, config, n):
-    vm = pipeline.visual_measurements(seq, config, n, progress=False)
+    vm = visual.visual_measurements(seq, config, n, progress=False)
     return vm, vm.timing["frontend_s"], vm.timing["backend_s"]
 
 
@@ -64,7 +64,7 @@ def main() -> None:
     _, _ = first_and_warm("metrics", lambda: pipeline.evaluate(fr.groundtruth, ins))
 
     per_config: dict[str, dict] = {}
-    base: dict[str, pipeline.VisualMeasurements] = {}
+    base: dict[str, visual.VisualMeasurements] = {}
     for config in ("visible", "thermal", "multispectral", "fourway"):
         vm, fe_first, be_first = _stage_times(seq, config, n)
         vm, fe_s, be_s = _stage_times(seq, config, n)
@@ -80,9 +80,9 @@ def main() -> None:
     }
     slots = {c: [base[c]] for c in base} | {"union": [base["visible"], base["thermal"]]}
     _, ekf_s = first_and_warm("ekf", lambda: pipeline.run_filter(fr, slots["visible"]))
-    _, _ = first_and_warm("vo_fuse_chain", lambda: pipeline.compose_trajectory(
+    _, _ = first_and_warm("vo_fuse_chain", lambda: visual.compose_trajectory(
         jax.tree_util.tree_map(lambda x: x[0], fr.groundtruth.poses()),
-        pipeline.fuse_vo(slots["union"], 22.46)[0]))  # fmt: skip
+        visual.fuse_vo(slots["union"], 22.46)[0]))  # fmt: skip
     for config, s in slots.items():
         t0 = time.perf_counter()
         pipeline.run_filter(fr, s)

@@ -3,7 +3,7 @@
 Imports geometry, ba, filters, vision and data (STYLE.md "Layout"); DESIGN.md §7.
 """
 
-from msjax.vio import pipeline, report, stereo_vo
+from msjax.vio import pipeline, report, stereo_vo, visual
 from msjax.vio.pipeline import CONFIGS, run_sequence
 from msjax.vio.stereo_vo import MotionEstimate, VOStatus, adjoint, estimate_motion
 
@@ -17,4 +17,5 @@ __all__ = [
     "report",
     "run_sequence",
     "stereo_vo",
+    "visual",
 ]

@@ -221,7 +221,7 @@ def link_fourway(
     x_c = xv @ np.asarray(r_cv).T
     p_c, front = _project(cam_c, x_c)
     mask = mask & front
-    d_c = float(cam_c.fx) * base_c / np.where(front, x_c[:, 2], 1.0)
+    d_c = float(np.asarray(cam_c.fx)) * base_c / np.where(front, x_c[:, 2], 1.0)
     # Cross-modal: |NCC| (inverted contrast), in a narrow window around the predicted disparity.
     cm, _ = stereo.match_ncc(
         cross[0], cross[1], p_c, mask, window=window, min_disparity=d_c - link_radius,
@@ -235,7 +235,7 @@ def link_fourway(
     p_t, front_t = _project(cam_t, ray @ np.asarray(r_tc).T)
     x_t = xv @ np.asarray(t_from_v.rotation).T + np.asarray(t_from_v.translation)
     ok = cm.mask & front_t & (x_t[:, 2] > 1e-6)
-    d_t = float(cam_t.fx) * base_t / np.where(ok, x_t[:, 2], 1.0)
+    d_t = float(np.asarray(cam_t.fx)) * base_t / np.where(ok, x_t[:, 2], 1.0)
     tm, _ = stereo.match_ncc(
         thermal[0], thermal[1], p_t, ok, window=window, min_disparity=d_t - link_radius,
         max_disparity=d_t + link_radius, min_score=min_score, ratio=None,
@@ -302,7 +302,7 @@ class _Pair:
                 # two images, and a denser right set more often holds the left corner's partner
                 # (on the synthetic visible pairs 2x raises the correct matches by a quarter).
                 fr = ft.extract(f["right"], capacity=2 * n, quality=q_r, region=region_r, **kw)
-        fx, base = float(self.rect.camera.fx), self.rect.baseline
+        fx, base = float(np.asarray(self.rect.camera.fx)), self.rect.baseline
         if self.polarity:
             # Cross-modal: correlate along the row instead of matching right corners (module
             # note of `stereo`), over the disparities of the depth limits.
@@ -405,7 +405,9 @@ class Frontend:
             min_depth=min_depth, max_depth=max_depth, thermal_method=thermal_method,
             ncc_window=int(ncc_window), ncc_score=float(ncc_score),
         )  # fmt: skip
-        self._link = dict(link_radius=link_radius, window=int(ncc_window), min_score=ncc_score)
+        self._link: dict[str, Any] = dict(
+            link_radius=link_radius, window=int(ncc_window), min_score=ncc_score
+        )
         main = "visible" if config == "fourway" else config
         left, right = sequence.stereo_pairs[main]
         self._main = _Pair(sequence, left, right, config == "multispectral", self._opt)

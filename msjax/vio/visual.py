@@ -1,0 +1,415 @@
+"""Visual measurements: stereo VO over a sequence as body-frame `RelativePose` measurements.
+
+The VO half of the pipeline (`msjax.vio.pipeline`, DESIGN.md §7): `visual_measurements` runs
+`msjax.vision.Frontend(seq, config).process(k)` for every frame pair (k, k+1) (a Python loop
+with a tqdm bar), then `stereo_vo.estimate_motion` `vmap`ped over the pairs in chunks of
+`BATCH`. Each camera motion `T_c = T_{c_k c_{k+1}}` and its covariance (of δ in
+`T_c = T̂_c Exp(δ)`) becomes the body motion `T_b = T_bc T_c T_bc⁻¹` in the `RelativePose`
+measurement space `z = [R_cᵀ(p - p_c), Log(R_cᵀ R)]`, its covariance `J C Jᵀ` with J the
+`jax.jacfwd` of the exact map (`body_measurement`). A pair whose front-end or VO status is not
+ok, whose result is not finite or which has fewer than `MIN_INLIERS` BA inliers is not
+measured.
+
+Also here: chaining body motions into a trajectory (`compose_trajectory`, thesis eq. 38-39 as
+corrected in DESIGN.md §16) with the constant-velocity fill of unmeasured pairs, the chained
+covariance of the absolute-pose model, and `fuse_vo`, the per-pair fusion of two
+configurations' motions ("union").
+
+Public names: `BATCH`, `MIN_INLIERS`, `VisualMeasurements`, `body_measurement`,
+`compose_trajectory`, `fill_constant_velocity`, `from_body_motions`, `fuse_vo`,
+`reference_camera`, `visual_measurements`.
+"""
+
+import time
+from collections.abc import Callable, Mapping
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from msjax.data.sequence import Sequence
+from msjax.filters import measurements
+from msjax.geometry import se3, so3
+
+BATCH = 32
+"""Frame pairs per back-end call (and per chunk of the other per-pair computations): the pairs
+are padded to a multiple of it, so one compilation serves every sequence length."""
+
+MIN_INLIERS = 20
+"""A VO motion from fewer BA inliers is not used (counted as `few_inliers`): with ~10 inliers the
+synthetic thermal VO is several standard deviations off while its covariance looks confident."""
+
+_BIG = 1e6  # covariance (m², rad²) of a pair without measurement, never used by the EKF
+
+
+# --------------------------------------------------------------------------- conversion
+
+
+def body_measurement(
+    motion: se3.Pose, covariance: Float[ArrayLike, "6 6"], body_from_camera: se3.Pose
+) -> tuple[Float[Array, "6"], Float[Array, "6 6"]]:
+    """A camera motion and its covariance as the body's `RelativePose` measurement.
+
+    `T_b = T_bc T_c T_bc⁻¹` (the body at k+1 in the body frame at k), z = `[t_b, Log(R_b)]`.
+    The covariance is pushed through the exact map `δ -> z(T̂_c Exp(δ)) ⊖ z(T̂_c)` (the
+    `RelativePose` residual: translation difference, right rotation error) by `jax.jacfwd`:
+    `R = J C Jᵀ`.
+
+    Args:
+        motion: `T_{c_k c_{k+1}}` (x_k = R x_{k+1} + t), camera frame, metres.
+        covariance: (6, 6) covariance of δ = [rho, phi] in `motion = motion_hat · Exp(δ)`.
+        body_from_camera: `T_bc`, camera to body.
+
+    Returns:
+        `(z (6,), R (6, 6))` (m and rad). Pure; jit- and vmap-able.
+    """
+    model = measurements.RelativePose()
+    cov = jnp.asarray(covariance)
+    inv_bc = se3.inverse(body_from_camera)
+
+    def z_of(delta):
+        t_c = se3.compose(motion, se3.exp(delta))
+        t_b = se3.compose(se3.compose(body_from_camera, t_c), inv_bc)
+        return jnp.concatenate([t_b.translation, so3.log(t_b.rotation)])
+
+    zero = jnp.zeros((6,), cov.dtype)
+    z0 = z_of(zero)
+    jac = jax.jacfwd(lambda d: model.residual(z_of(d), z0))(zero)
+    r = jac @ cov @ jac.T
+    return z0, 0.5 * (r + r.T)
+
+
+_BODY_MEASUREMENTS = jax.jit(jax.vmap(body_measurement, in_axes=(0, 0, None)))
+
+
+def _compose_z(pose: se3.Pose, z: Array) -> se3.Pose:
+    """`pose · T(z)` with `T(z) = (Exp(z[3:]), z[:3])`: p + R t, R R_z (eq. 38-39 corrected)."""
+    return se3.Pose(pose.rotation @ so3.exp(z[3:]), pose.translation + pose.rotation @ z[:3])
+
+
+@jax.jit
+def _chain(start: se3.Pose, zs: Array) -> se3.Pose:
+    def step(pose, z):
+        new = _compose_z(pose, z)
+        return new, new
+
+    _, poses = jax.lax.scan(step, start, zs)
+    return se3.Pose(
+        jnp.concatenate([start.rotation[None], poses.rotation]),
+        jnp.concatenate([start.translation[None], poses.translation]),
+    )
+
+
+def compose_trajectory(start: se3.Pose, zs: Float[ArrayLike, "m 6"]) -> se3.Pose:
+    """Chain body motions from a start pose: `p_t = p_{t-1} + R_{t-1} t`, `R_t = R_{t-1} R`.
+
+    Args:
+        start: body-to-world pose of frame 0.
+        zs: (m, 6) body motions `[t_b, Log(R_b)]` of the pairs (k, k+1).
+
+    Returns:
+        (m + 1) body-to-world poses (thesis eq. 38-39 corrected, DESIGN.md §16).
+    """
+    z = np.asarray(zs, np.float64)
+    if z.ndim != 2 or z.shape[-1] != 6:
+        raise ValueError(f"zs must have shape (m, 6), got {z.shape}")
+    m = z.shape[0]
+    # Identity motions pad the chain to a multiple of BATCH: one compilation per BATCH.
+    z = np.concatenate([z, np.zeros(((-m) % BATCH, 6))])
+    poses = _chain(se3.Pose(jnp.asarray(start.rotation), jnp.asarray(start.translation)), z)
+    return se3.Pose(poses.rotation[: m + 1], poses.translation[: m + 1])
+
+
+def fill_constant_velocity(zs: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Body motions with each unmeasured pair replaced by the last measured one (identity first).
+
+    Args:
+        zs: (m, 6) body motions; ok: (m,) bool, which are measured.
+
+    Returns:
+        (m, 6) motions for the VO chain.
+    """
+    out = np.array(zs, dtype=np.float64)
+    last = np.zeros(6)
+    for k in range(out.shape[0]):
+        if ok[k]:
+            last = out[k]
+        else:
+            out[k] = last
+    return out
+
+
+@jax.jit
+def chain_with_covariance(start: se3.Pose, zs: Array, covs: Array):
+    """Chained absolute poses and their `[δp world, δθ right]` covariance (first order, exact J)."""
+    model = measurements.AbsolutePose()
+
+    def as_z(pose):
+        return jnp.concatenate([pose.translation, so3.log(pose.rotation)])
+
+    def perturbed(pose, d):
+        return se3.Pose(pose.rotation @ so3.exp(d[3:]), pose.translation + d[:3])
+
+    def step(carry, x):
+        pose, cov = carry
+        z, c = x
+        new = _compose_z(pose, z)
+        z_new = as_z(new)
+        zero = jnp.zeros((6,), cov.dtype)
+        # Error of the previous pose (AbsolutePose convention) and of the motion (RelativePose).
+        a = jax.jacfwd(lambda d: model.residual(as_z(_compose_z(perturbed(pose, d), z)), z_new))
+        b = jax.jacfwd(lambda d: model.residual(as_z(_compose_z(pose, _boxplus_z(z, d))), z_new))
+        ja, jb = a(zero), b(zero)
+        cov = ja @ cov @ ja.T + jb @ c @ jb.T
+        cov = 0.5 * (cov + cov.T)
+        return (new, cov), (z_new, cov)
+
+    cov0 = jnp.zeros((6, 6), zs.dtype)
+    _, (z_abs, cov_abs) = jax.lax.scan(step, (start, cov0), (zs, covs))
+    return z_abs, cov_abs
+
+
+def _boxplus_z(z: Array, d: Array) -> Array:
+    """`z ⊕ d` in the RelativePose convention: translation + d, rotation `R_z Exp(d_θ)`."""
+    return jnp.concatenate([z[:3] + d[:3], so3.log(so3.exp(z[3:]) @ so3.exp(d[3:]))])
+
+
+# --------------------------------------------------------------------------- VO measurements
+
+
+class VisualMeasurements(NamedTuple):
+    """VO of one stereo configuration over the N - 1 frame pairs (numpy).
+
+    Attributes:
+        z: (N-1, 6) body motions `[t_b (m), Log(R_b) (rad)]` (`RelativePose` format).
+        z_cov: (N-1, 6, 6) their covariance.
+        ok: (N-1,) bool, whether the pair gives a measurement (front-end and VO ok, finite,
+            at least `min_inliers` BA inliers).
+        frontend_status: (N-1,) int `FrontendStatus` values (0 ok).
+        vo_status: (N-1,) int `VOStatus` values (0 ok; -1 where the back-end did not run).
+        num_inliers: (N-1,) int.
+        status_names: (frontend names by value, VO names by value) for the counts.
+        timing: seconds of the front-end and the back-end.
+    """
+
+    z: np.ndarray
+    z_cov: np.ndarray
+    ok: np.ndarray
+    frontend_status: np.ndarray
+    vo_status: np.ndarray
+    num_inliers: np.ndarray
+    status_names: tuple[dict[int, str], dict[int, str]]
+    timing: dict[str, float]
+
+
+def from_body_motions(
+    z: ArrayLike, z_cov: ArrayLike, ok: ArrayLike | None = None
+) -> VisualMeasurements:
+    """`VisualMeasurements` from body motions (e.g. simulated VO); statuses ok where `ok`."""
+    z, z_cov = np.asarray(z, np.float64), np.asarray(z_cov, np.float64)
+    m = z.shape[0]
+    good = np.ones(m, bool) if ok is None else np.asarray(ok, bool)
+    status = np.where(good, 0, 1)
+    return VisualMeasurements(
+        z, z_cov, good, status, status, np.zeros(m, int),
+        ({0: "ok", 1: "failed"}, {0: "ok", 1: "failed"}), {},
+    )  # fmt: skip
+
+
+def _enum_names(enum) -> dict[int, str]:
+    """`{value: name}` of an `equinox.Enumeration` or an `enum.IntEnum` class."""
+    items = getattr(enum, "_name_to_item", None)  # equinox.Enumeration
+    if items is not None:
+        return {int(item._value): name for name, item in items.items()}
+    return {int(m.value): name.lower() for name, m in getattr(enum, "__members__", {}).items()}
+
+
+def _status_values(status) -> np.ndarray:
+    """Integer values of a (batched) `eqx.Enumeration` item or an int array."""
+    return np.asarray(getattr(status, "_value", status)).astype(int)
+
+
+_BACKENDS: dict[tuple, Callable] = {}
+
+
+def _backend(options: tuple):
+    """The jitted, vmapped `estimate_motion` for one set of static options (compiled once)."""
+    if options not in _BACKENDS:
+        from msjax.vio import stereo_vo
+
+        kwargs = dict(options)
+
+        def one(key, points, pixels, mask, pixels_right, mask_right, camera, baseline):
+            return stereo_vo.estimate_motion(
+                key, points, pixels, mask, camera, pixels_right_k1=pixels_right,
+                mask_right=mask_right, baseline=baseline, **kwargs,
+            )  # fmt: skip
+
+        _BACKENDS[options] = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, None, None)))
+    return _BACKENDS[options]
+
+
+def _run_backend(
+    options: tuple,
+    keys,
+    arrays: dict[str, np.ndarray],
+    camera,
+    baseline,
+    body_from_camera: se3.Pose,
+):
+    """`estimate_motion` and `body_measurement` over all pairs in chunks of `BATCH`.
+
+    The last chunk is padded with fully masked problems. Returns numpy `(z, z_cov,
+    num_inliers, status values)`.
+    """
+    fn = _backend(options)
+    m = keys.shape[0]
+    pad = (-m) % BATCH
+    if pad:
+        keys = jnp.concatenate([keys, jax.random.split(jax.random.key(0), pad)])
+        arrays = {k: np.concatenate([v, np.zeros((pad, *v.shape[1:]), v.dtype)])
+                  for k, v in arrays.items()}  # fmt: skip
+    outs = []
+    for i in range(0, m + pad, BATCH):
+        sl = slice(i, i + BATCH)
+        est = fn(
+            keys[sl], arrays["points"][sl], arrays["pixels"][sl], arrays["mask"][sl],
+            arrays["pixels_right"][sl], arrays["mask_right"][sl], camera, baseline,
+        )  # fmt: skip
+        z, z_cov = _BODY_MEASUREMENTS(est.motion, est.covariance, body_from_camera)
+        outs.append((np.asarray(z), np.asarray(z_cov), np.asarray(est.num_inliers),
+                     _status_values(est.status)))  # fmt: skip
+    return tuple(np.concatenate([o[i] for o in outs])[:m] for i in range(4))
+
+
+def visual_measurements(
+    seq: Sequence,
+    config: str,
+    num_frames: int,
+    *,
+    seed: int = 0,
+    progress: bool = True,
+    frontend_options: Mapping[str, Any] | None = None,
+    vo_options: Mapping[str, Any] | None = None,
+    min_inliers: int = MIN_INLIERS,
+) -> VisualMeasurements:
+    """Front-end over the frame pairs (tqdm), then the VO back-end `vmap`ped over the pairs.
+
+    The back-end runs on chunks of `BATCH` pairs (one compilation for any length); a pair with
+    a front-end status other than ok enters it fully masked (and comes out `too_few_points`).
+
+    Args:
+        seq: the sequence.
+        config: "visible", "thermal", "multispectral" or "fourway".
+        num_frames: N, the pairs (k, k+1) for k < N - 1.
+        seed: RANSAC keys: `jax.random.key(seed)` split into one key per pair.
+        progress: tqdm bar.
+        frontend_options: keyword arguments of `vision.Frontend`.
+        vo_options: keyword arguments of `stereo_vo.estimate_motion` (threshold, priors, ...).
+        min_inliers: fewer BA inliers than this and the pair is not measured (`MIN_INLIERS`).
+
+    Returns:
+        `VisualMeasurements` in the body frame.
+    """
+    from tqdm import tqdm
+
+    from msjax import vision
+    from msjax.vio import stereo_vo
+
+    t0 = time.perf_counter()
+    fe = vision.Frontend(seq, config, **dict(frontend_options or {}))
+    outs = []
+    for k in tqdm(range(num_frames - 1), desc=f"{seq.name} {config}", unit="frame",
+                  disable=not progress, leave=False):  # fmt: skip
+        outs.append(fe.process(k))
+    t1 = time.perf_counter()
+    stack = {f: np.stack([np.asarray(getattr(o, f)) for o in outs])
+             for f in ("points", "pixels", "pixels_right", "mask", "mask_right")}  # fmt: skip
+    fe_status = np.asarray([int(o.status) for o in outs])
+    opts = dict(vo_options or {})
+    if "dt" not in opts and ("max_speed" in opts or "max_rate" in opts):
+        times = np.asarray(seq.cameras[reference_camera(seq, config)].timestamps)
+        opts["dt"] = float(np.median(np.diff(times[:num_frames])))
+    keys = jax.random.split(jax.random.key(seed), num_frames - 1)
+    good = (fe_status == 0)[:, None]
+    stack["mask"] = stack["mask"] & good
+    stack["mask_right"] = stack["mask_right"] & stack["mask"]
+    camera = type(fe.camera)(*(np.asarray(v, np.float64) for v in fe.camera))
+    z, z_cov, inliers, vo_status = _run_backend(
+        tuple(sorted(opts.items())),
+        keys,
+        stack,
+        camera,
+        np.asarray(float(fe.baseline)),
+        fe.body_from_camera,
+    )
+    finite = np.all(np.isfinite(z), axis=1) & np.all(np.isfinite(z_cov), axis=(1, 2))
+    ok = (fe_status == 0) & (vo_status == 0) & finite & (inliers >= min_inliers)
+    z = np.where(ok[:, None], z, 0.0)
+    z_cov = np.where(ok[:, None, None], z_cov, _BIG * np.eye(6))
+    t2 = time.perf_counter()
+    fe_names = _enum_names(vision.FrontendStatus)
+    return VisualMeasurements(
+        z, z_cov, ok, fe_status, vo_status, inliers,
+        (fe_names, _enum_names(stereo_vo.VOStatus)),
+        {"frontend_s": t1 - t0, "backend_s": t2 - t1},
+    )  # fmt: skip
+
+
+def reference_camera(seq: Sequence, config: str) -> str:
+    """The reference (left) camera of a configuration: its timestamps are the frames."""
+    pair = "visible" if config in ("fourway", "union") else config
+    if pair not in seq.stereo_pairs:
+        raise ValueError(
+            f"sequence {seq.name!r} has no {pair!r} stereo pair (has {sorted(seq.stereo_pairs)})"
+        )
+    return seq.stereo_pairs[pair][0]
+
+
+@jax.jit
+def _fuse_pairs(za: Array, ca: Array, zb: Array, cb: Array, gate: Array):
+    """Vmapped over pairs: information-weighted mean of a and b (linearised at a), its NIS."""
+    model = measurements.RelativePose()
+
+    def one(za, ca, zb, cb):
+        r = model.residual(zb, za)
+        s = ca + cb
+        chol = jnp.linalg.cholesky(s)
+        ok = jnp.all(jnp.isfinite(chol))
+        chol = jnp.where(ok, chol, jnp.eye(6, dtype=s.dtype))
+        white = jax.scipy.linalg.solve_triangular(chol, r, lower=True)
+        nis = jnp.where(ok, jnp.sum(white * white), jnp.inf)
+        gain = jax.scipy.linalg.cho_solve((chol, True), ca.T).T  # Ca S⁻¹ (S symmetric)
+        fused = _boxplus_z(za, gain @ r)
+        smaller_a = jnp.trace(ca) <= jnp.trace(cb)
+        return jnp.where(nis <= gate, fused, jnp.where(smaller_a, za, zb))
+
+    return jax.vmap(one)(za, ca, zb, cb)
+
+
+def fuse_vo(slots: list[VisualMeasurements], gate: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per pair, one body motion from one or two slots (module docstring, "union"), and `ok`.
+
+    Both measured: their information-weighted mean `z_a ⊕ C_a (C_a + C_b)⁻¹ (z_b ⊖ z_a)` if the
+    difference passes the chi-square `gate`, else the one with the smaller covariance trace;
+    one measured: that one.
+    """
+    if len(slots) == 1:
+        return slots[0].z, slots[0].ok
+    if len(slots) != 2:
+        raise ValueError(f"fuse_vo takes one or two slots, got {len(slots)}")
+    a, b = slots
+    m = a.z.shape[0]
+    pad = (-m) % BATCH  # one compilation per BATCH of pairs
+
+    def ext(x, fill):
+        return np.concatenate([x, np.broadcast_to(fill, (pad, *x.shape[1:]))])
+
+    eye = np.eye(6)
+    fused = np.asarray(_fuse_pairs(ext(a.z, 0.0), ext(a.z_cov, eye), ext(b.z, 0.0),
+                                   ext(b.z_cov, eye), np.asarray(gate)))[:m]  # fmt: skip
+    both = (a.ok & b.ok)[:, None]
+    z = np.where(both, fused, np.where(a.ok[:, None], a.z, b.z))
+    return z, a.ok | b.ok

@@ -1,0 +1,74 @@
+"""Tests of msjax.vio.visual: body-frame measurement conversion, trajectory composition."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from msjax.data import synthetic
+from msjax.filters import measurements
+from msjax.geometry import se3, so3
+from msjax.vio import visual
+
+
+def _matrix(pose: se3.Pose) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = np.asarray(pose.rotation), np.asarray(pose.translation)
+    return m
+
+
+def _random_spd(rng, sigmas):
+    a = rng.normal(size=(6, 6))
+    q, _ = np.linalg.qr(a)
+    c = q @ np.diag(rng.uniform(0.5, 1.5, 6)) @ q.T
+    d = np.diag(sigmas)
+    return d @ c @ d
+
+
+def test_body_measurement_is_the_conjugated_motion_and_its_covariance_is_calibrated(rng):
+    t_bc = synthetic.rig()["thermal_left"][3]
+    motion = se3.Pose(so3.exp(jnp.array([0.02, -0.05, 0.03])), jnp.array([0.1, -0.02, 0.4]))
+    cov = _random_spd(rng, [0.01, 0.01, 0.01, 0.01, 0.01, 0.01])
+    z, r = jax.jit(visual.body_measurement)(motion, cov, t_bc)
+    # The mean: T_b = T_bc T_c T_bc⁻¹ with 4x4 matrices (independent of se3).
+    tb = _matrix(t_bc) @ _matrix(motion) @ np.linalg.inv(_matrix(t_bc))
+    np.testing.assert_allclose(z[:3], tb[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(so3.exp(z[3:]), tb[:3, :3], atol=1e-12)
+    # Monte Carlo: δ ~ N(0, C), T_c = T̂_c Exp(δ), T_b = T_bc T_c T_bc⁻¹, and the residual
+    # z(δ) ⊖ ẑ in RelativePose's terms (translation difference, right rotation error).
+    n = 40000
+    deltas = rng.multivariate_normal(np.zeros(6), cov, size=n)
+    model = measurements.RelativePose()
+
+    @jax.jit
+    @jax.vmap
+    def residual(d):
+        tb_d = se3.compose(se3.compose(t_bc, se3.compose(motion, se3.exp(d))), se3.inverse(t_bc))
+        return model.residual(jnp.concatenate([tb_d.translation, so3.log(tb_d.rotation)]), z)
+
+    res = np.asarray(residual(deltas))
+    emp = np.cov(res.T)
+    scale = np.sqrt(np.outer(np.diag(r), np.diag(r)))
+    # Sampling error of a covariance entry ~ sqrt(2 / n) ≈ 0.7% of sqrt(R_ii R_jj); the
+    # first-order map adds O(|δ|) ≈ 1% relative (δ ~ 1e-2): 4% bounds both with margin.
+    np.testing.assert_array_less(np.abs(emp - np.asarray(r)) / scale, 0.04)
+    assert np.allclose(r, np.asarray(r).T) and np.all(np.linalg.eigvalsh(r) > 0)
+
+
+def test_compose_trajectory_matches_matrix_chain_and_fills_failures(rng):
+    start = se3.Pose(so3.exp(jnp.array([0.1, 0.2, -0.3])), jnp.array([1.0, 2.0, 0.5]))
+    zs = np.concatenate([rng.normal(0, 0.1, (5, 3)), rng.normal(0, 0.05, (5, 3))], axis=1)
+    poses = visual.compose_trajectory(start, zs)
+    m = _matrix(start)
+    np.testing.assert_allclose(poses.translation[0], m[:3, 3], atol=1e-12)
+    for k in range(5):
+        step = np.eye(4)
+        step[:3, :3], step[:3, 3] = np.asarray(so3.exp(zs[k, 3:])), zs[k, :3]
+        m = m @ step  # p_t = p_{t-1} + R_{t-1} T_vo, R_t = R_{t-1} R_vo
+        np.testing.assert_allclose(poses.translation[k + 1], m[:3, 3], atol=1e-12)
+        np.testing.assert_allclose(poses.rotation[k + 1], m[:3, :3], atol=1e-12)
+    ok = np.array([False, True, False, False, True])
+    filled = visual.fill_constant_velocity(zs, ok)
+    np.testing.assert_array_equal(filled[0], np.zeros(6))  # identity before any measurement
+    np.testing.assert_array_equal(filled[2], zs[1])
+    np.testing.assert_array_equal(filled[3], zs[1])
+    np.testing.assert_array_equal(filled[4], zs[4])
