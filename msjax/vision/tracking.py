@@ -111,6 +111,10 @@ def track(
     out[idx] = np.where(ok[:, None], p1f, 0.0)
     ok_out[idx] = ok
     if return_error:
-        err_out[idx] = np.where(ok, err.reshape(-1).astype(np.float64), np.inf)
+        # OpenCV leaves the error of a lost track undefined (seen as a signalling NaN, whose
+        # cast warns): lost or non-finite errors become inf.
+        with np.errstate(invalid="ignore"):
+            e = err.reshape(-1).astype(np.float64)
+        err_out[idx] = np.where(ok & np.isfinite(e), e, np.inf)
         return out, ok_out, err_out
     return out, ok_out
