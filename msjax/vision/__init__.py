@@ -23,7 +23,7 @@ from msjax.vision.stereo import (
     refine,
     triangulate,
 )
-from msjax.vision.thermal import is_blank, normalize
+from msjax.vision.thermal import destripe, is_blank, normalize
 from msjax.vision.tracking import track
 
 __all__ = [
@@ -37,6 +37,7 @@ __all__ = [
     "Rectifier",
     "StereoMatches",
     "describe",
+    "destripe",
     "detect",
     "extract",
     "is_blank",

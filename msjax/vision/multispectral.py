@@ -264,6 +264,8 @@ class _Pair:
     def _image(self, stream, k: int, side: int) -> tuple[np.ndarray, bool]:
         img = _gray(stream.images[k])
         if stream.modality == "thermal" or img.dtype != np.uint8:
+            if self.opt["destripe"]:
+                img = thermal.destripe(img)
             img = thermal.normalize(img, method=self.opt["thermal_method"])
         blank = thermal.is_blank(img)
         rect = self.rect.rectify_left(img) if side == 0 else self.rect.rectify_right(img)
@@ -343,7 +345,7 @@ class Frontend:
         capacity: int = 300,
         grid: tuple[int, int] = (8, 6),
         quality: float = 0.01,
-        thermal_quality: float = 0.001,
+        thermal_quality: float = 0.02,
         min_distance: float = 8.0,
         band: float = 1.5,
         ratio: float = 0.8,
@@ -356,6 +358,7 @@ class Frontend:
         link_radius: float = 4.0,
         ncc_window: int = 15,
         ncc_score: float = 0.7,
+        destripe: bool = True,
     ):
         """Build rectification maps and options.
 
@@ -365,8 +368,11 @@ class Frontend:
             config: one of `CONFIGS`.
             capacity: N, corners per image and rows of the output.
             grid, quality, min_distance: `features.detect` options.
-            thermal_quality: GFTT quality level for thermal images, lower than for visible ones
-                because one hot object sets the scale of the whole image's corner scores.
+            thermal_quality: GFTT quality level for thermal images. Weak thermal corners sit
+                on sensor noise and fixed pattern, which track as static points and bias the
+                motion. Thermal EKF ATE (m, 4 s) on traj1/2/3-none-empty and
+                traj1-thermal-objects: 0.013 / 0.153 / 0.067 / 0.035 at 0.001 without
+                destriping, 0.011 / 0.009 / 0.015 / 0.027 at 0.02 with it.
             band, ratio: `stereo.match` options.
             window, levels, fb_threshold: `tracking.track` options.
             min_depth, max_depth: `stereo.triangulate` limits, metres.
@@ -374,6 +380,8 @@ class Frontend:
             link_radius: `link_fourway`'s disparity search radius, pixels.
             ncc_window, ncc_score: `stereo.match_ncc` window and least |NCC| of cross-modal
                 matches ("multispectral" pair and the "fourway" link).
+            destripe: remove column fixed-pattern noise from thermal images before
+                normalising them (`thermal.destripe`).
         """
         if not isinstance(sequence, Sequence):
             raise ValueError(
@@ -403,7 +411,7 @@ class Frontend:
             thermal_quality=thermal_quality, min_distance=min_distance,
             band=band, ratio=ratio, window=window, levels=levels, fb_threshold=fb_threshold,
             min_depth=min_depth, max_depth=max_depth, thermal_method=thermal_method,
-            ncc_window=int(ncc_window), ncc_score=float(ncc_score),
+            ncc_window=int(ncc_window), ncc_score=float(ncc_score), destripe=bool(destripe),
         )  # fmt: skip
         self._link: dict[str, Any] = dict(
             link_radius=link_radius, window=int(ncc_window), min_score=ncc_score

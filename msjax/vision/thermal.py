@@ -6,7 +6,19 @@ in a few grey levels. Percentile AGC (automatic gain control) maps the `low`..`h
 to 0..255 and clips the tails (DESIGN.md §7); CLAHE then equalises contrast locally (Zuiderveld,
 "Contrast Limited Adaptive Histogram Equalization", Graphics Gems IV, 1994).
 
-Public names: `normalize`, `is_blank`.
+Column fixed-pattern noise (`destripe`): a microbolometer's column read-out amplifiers add a
+per-column offset that stays put in the image while the scene moves. Corners on those stripes
+track as static points and bias VO towards zero motion: on the synthetic `traj2-none-empty`
+(column FPN of 6 counts against a printed-texture contrast of up to 50) thermal KLT tracks
+recovered a median 0.94 of the true flow, and the thermal VO underestimated forward motion by
+7.8 mm per frame (a quarter of it); the EKF fed with it ended at 0.153 m ATE, worse than the
+INS alone. `destripe` subtracts, per column, the column median's deviation from a running
+median of the column-median profile: a single-frame destriping that needs no camera motion and
+keeps scene edges (a step of the profile survives a running median, an isolated column
+offset does not). With it, and the front-end's thermal corner quality raised to 0.02, the same
+run gives 0.0085 m.
+
+Public names: `normalize`, `destripe`, `is_blank`.
 """
 
 import cv2
@@ -27,6 +39,32 @@ def _check_image(image: np.ndarray, name: str = "image") -> np.ndarray:
     if img.shape[0] < 2 or img.shape[1] < 2:
         raise ValueError(f"{name} must be at least 2x2, got shape {img.shape}")
     return img
+
+
+def destripe(image: np.ndarray, *, width: int = 15) -> np.ndarray:
+    """Remove per-column offsets (column fixed-pattern noise, module note); dtype kept.
+
+    Args:
+        image: (H, W) uint16 counts or uint8 grey levels.
+        width: odd window of the running median along the column profile, in columns.
+
+    Returns:
+        (H, W) image of the same dtype: each column shifted by the difference between its
+        median and the running median (over `width` columns) of the column-median profile,
+        clipped to the dtype's range. The running median keeps steps of the profile (a scene
+        edge) and removes what differs from both neighbours (a column offset).
+    """
+    img = _check_image(image)
+    if width < 3 or width % 2 == 0:
+        raise ValueError(f"width must be an odd integer >= 3, got {width}")
+    x = img.astype(np.float32)
+    profile = np.median(x, axis=0)
+    h = width // 2
+    padded = np.pad(profile, h, mode="reflect")
+    smooth = np.median(np.lib.stride_tricks.sliding_window_view(padded, width), axis=-1)
+    x -= (profile - smooth)[None, :]
+    top = float(np.iinfo(img.dtype).max)
+    return np.clip(np.round(x), 0.0, top).astype(img.dtype)
 
 
 def normalize(

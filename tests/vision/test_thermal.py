@@ -80,3 +80,27 @@ def test_bad_arguments():
         thermal.normalize(img, method="hist")
     with pytest.raises(ValueError, match="low, high"):
         thermal.normalize(img, low=50.0, high=10.0)
+
+
+def test_destripe_removes_column_offsets_and_keeps_edges():
+    rng = np.random.default_rng(5)
+    h, w = 64, 80
+    u = np.arange(w, dtype=np.float64)
+    # A gentle ramp across columns (a running median keeps the offsets where the profile
+    # climbs faster than they scatter: then destriping leaves them, it does no harm).
+    scene = 8000.0 + 0.5 * u[None, :] + np.zeros((h, 1))
+    scene[:, 40:] += 300.0  # a vertical scene edge
+    offsets = rng.normal(0.0, 6.0, w)  # the renderer's column FPN
+    img = np.round(scene + offsets[None, :]).astype(np.uint16)
+    out = thermal.destripe(img)
+    assert out.dtype == np.uint16 and out.shape == img.shape
+    err = out.astype(np.float64) - scene
+    # The offsets (sigma 6 counts) drop to the running median's own scatter (about
+    # 1.25 sigma / sqrt(15) per column) plus rounding: measured 2.6, half of them at most.
+    assert np.std(err[:, 8:-8]) < 0.5 * np.std(offsets)
+    # The 300-count edge is kept: the step between the 7 columns on either side of it.
+    step = out[:, 41:48].astype(float).mean() - out[:, 33:40].astype(float).mean()
+    np.testing.assert_allclose(step, 300.0 + 0.5 * 8, atol=6.0)
+    np.testing.assert_array_equal(thermal.destripe(np.full((8, 8), 7, np.uint8)), 7)
+    with pytest.raises(ValueError, match="width"):
+        thermal.destripe(img, width=4)
