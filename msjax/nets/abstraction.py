@@ -1,0 +1,503 @@
+"""Multispectral error elimination (thesis 4.2, Fig. 87, Table 5): abstraction nets + pose model.
+
+The framework (thesis 4.2.2) compartmentalises odometry into
+1. an ABSTRACTION network: image -> edge map (`target="edges"`, labels: OpenCV Canny of the
+   clean render) or keypoint map (`target="keypoints"`, labels: GFTT corners), trained with
+   the class-balanced binary cross-entropy of HED (`losses.balanced_bce`, thesis 4.2.2);
+2. a POSE model (Fig. 87): two identical abstraction instances, branch A and branch B, each
+   applied to frames k and k+1 of its image stream; the four abstraction maps (sigmoid
+   probabilities) are pooled, flattened and concatenated with the last output of a three-layer
+   IMU LSTM stack, and the dense head of Table 5 maps that vector to the pose
+   `[t (m), so3.log (rad)]` of body k+1 in body k, trained with eq. 55, λ = 20;
+3. ERROR ELIMINATION: every weight frozen except branch B, whose input becomes thermal; B is
+   retrained by the pose loss alone (`eliminate_errors`), so it learns to produce from thermal
+   images the abstraction the frozen head expects from visible ones.
+
+Our reading of Fig. 87 (the thesis gives no layer table for the abstraction network, "the basic
+abstraction model is not the subject of this work"):
+- "Stereo" streams: branch A always sees the left visible camera; branch B sees the second
+  stream, visible in stages 1-2 (the same visible_left images: `Pairs` carries one camera per
+  modality, so B's visible stream is A's) and thermal_left in stage 3, the multispectral pair
+  of the classical pipeline. Odometry needs two time steps, so each branch abstracts frames k
+  and k+1 with shared weights.
+- The two branches are one network until stage 3 (thesis: "the two identical models refer to
+  a single deep-learning based model architecture ... it proves feasible to initiate the
+  parameters of the two abstraction models to be identical"): stages 1-2 train and use branch
+  A for both streams (its maps computed once), and stage 3 starts from `tie(model)`, B := A.
+- Abstraction network: a small U-Net (our choice): conv 3x3 c1, conv 3x3/2 c2, conv 3x3/2 c3,
+  x2 nearest upsampling + conv 3x3 c2, concatenated with the c2 features, x2 upsampling + conv
+  3x3 c1, concatenated with the c1 features, conv 3x3 to one logit channel; leaky ReLU, no
+  batch norm (the frozen branch A must stay frozen in stage 3: batch-norm running statistics
+  would drift under the new input). Upsampling + convolution instead of transposed
+  convolutions: no checkerboard artefacts in the thin edge maps, and a third of the gradient
+  time on CPU.
+  Input height and width must be multiples of 4.
+- "The addition of an upsampling layer ... to produce a flattened tensor of 1,500 neurons ...
+  post the concatenation of the two abstractions": the four maps are adaptive-average-pooled
+  to a `pool` grid each; faithful 15 x 25 cells x 4 maps = 1500 (parameter-free).
+- IMU: `[gyro (rad/s), accel / 9.81]` samples of `[t_k, t_k+1)` (accel in units of g so both
+  halves are O(1)); three stacked unidirectional LSTMs, hidden 1000 in the faithful
+  configuration (DESIGN.md §16: a parameter).
+- Table 5: Dense 4000, 3000, 2000, 1500, 1000, 500, 6 with leaky ReLU between
+  (`layers.MLP`); its input is 1500 + 1000 = 2500.
+
+Configurations (`CONFIGS`): faithful = 640 x 480 inputs (the ZED-like visible camera), U-Net
+channels (32, 64, 128), pool (15, 25), LSTM hidden 1000, Table 5 widths: 53,458,880 parameters
+(LSTMs 20,036,000, head 33,015,006, each branch 203,937). small = 96 x 72, channels (4, 8, 16),
+pool (9, 12), LSTM hidden 32, widths / 20 (200, 150, 100, 75, 50, 25): 179,322 parameters.
+
+Stages and the trainer contract (DESIGN.md §11): `loss_abstraction` (stage 1, BCE of branch
+A on visible frame k), `loss_pose` (stage 2, pose loss with A on both visible streams; the
+abstraction maps pass a stop-gradient, so only the LSTM and the head learn), `loss`
+= their sum (the trainer's `MODELS["abstraction"]`: stages 1 and 2 in one run, each part
+trained by its own objective), `loss_thermal` (stage 3: B on thermal, all gradients; train it
+with `train.fit(filter_spec=trainable(model, "thermal"))`, as `eliminate_errors` does).
+`evaluate` reports the visible pose metrics and the BCE; `evaluate_thermal` the multispectral
+ones (A on visible, B on thermal; call it on `tie(model)` for the numbers before stage 3).
+`STAGES` maps each stage to its `(loss, evaluate)`, `trainable(model, stage)` to its filter.
+"""
+
+from collections.abc import Callable
+from typing import Any, Literal, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
+
+from msjax.nets import layers, losses
+from msjax.nets.data import Pairs
+
+Config = Literal["small", "faithful"]
+Target = Literal["edges", "keypoints"]
+Stage = Literal["abstraction", "pose", "thermal"]
+LossOut = tuple[Array, tuple[eqx.nn.State, dict[str, Array]]]
+
+POSE_LAMBDA = 20.0
+"""Rotation weight λ of the pose loss (thesis 4.2.2, eq. 55: "the value ... that proved optimal
+is 20")."""
+
+GRAVITY = 9.81
+"""Accelerometer inputs are divided by this (m/s^2), so the IMU features are O(1)."""
+
+
+class Spec(NamedTuple):
+    """Hyper-parameters of one configuration.
+
+    Attributes:
+        resolution: (width, height) of the input images (multiples of 4).
+        channels: U-Net channels (c1, c2, c3) at full, half and quarter resolution.
+        pool: (rows, columns) grid each abstraction map is averaged to before the head.
+        hidden: hidden size of each of the three IMU LSTMs.
+        widths: hidden widths of the dense head (Table 5 without the final 6).
+    """
+
+    resolution: tuple[int, int]
+    channels: tuple[int, int, int]
+    pool: tuple[int, int]
+    hidden: int
+    widths: tuple[int, ...]
+
+
+CONFIGS: dict[str, Spec] = {
+    "faithful": Spec(
+        (640, 480), (32, 64, 128), (15, 25), 1000, (4000, 3000, 2000, 1500, 1000, 500)
+    ),
+    "small": Spec((96, 72), (4, 8, 16), (9, 12), 32, (200, 150, 100, 75, 50, 25)),
+}
+
+
+def _upsample(x: Float[Array, "c h w"]) -> Float[Array, "c 2h 2w"]:
+    """Nearest-neighbour x2 upsampling (exact inverse of the stride-2 sizes)."""
+    return jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
+
+
+def _bins(n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, n_in) averaging matrix: bin i covers [floor(i n / m), ceil((i + 1) n / m))."""
+    p = np.zeros((n_out, n_in), np.float32)
+    for i in range(n_out):
+        lo, hi = (i * n_in) // n_out, -((-(i + 1) * n_in) // n_out)
+        p[i, lo:hi] = 1.0 / (hi - lo)
+    return p
+
+
+def adaptive_average(x: Float[ArrayLike, "c h w"], grid: tuple[int, int]) -> Float[Array, "c r q"]:
+    """Adaptive average pooling of `(c, h, w)` to `(c, rows, cols)` (PyTorch's bin rule).
+
+    Two constant matrix products `P_r x P_cᵀ` (cheaper to compile than windowed pooling).
+    """
+    x = jnp.asarray(x, layers.DTYPE)
+    pr = jnp.asarray(_bins(x.shape[1], grid[0]))
+    pc = jnp.asarray(_bins(x.shape[2], grid[1]))
+    return jnp.einsum("rh,chw,qw->crq", pr, x, pc)
+
+
+class AbstractionNet(eqx.Module):
+    """Image -> logit map of edges or keypoints: a small U-Net (module note), `(1, h, w)` both.
+
+    h and w must be multiples of 4 (two stride-2 levels and their exact inverses).
+    """
+
+    enc1: layers.ConvBlock
+    enc2: layers.ConvBlock
+    enc3: layers.ConvBlock
+    dec2: layers.ConvBlock
+    dec1: layers.ConvBlock
+    out: layers.ConvBlock
+    target: str = eqx.field(static=True)
+
+    def __init__(self, channels: tuple[int, int, int], target: str = "edges", *,
+                 key: PRNGKeyArray):  # fmt: skip
+        """Args: `channels` (c1, c2, c3); `target` "edges" or "keypoints"; `key`."""
+        if target not in ("edges", "keypoints"):
+            raise ValueError(f"target must be 'edges' or 'keypoints', got {target!r}")
+        c1, c2, c3 = channels
+        k = jax.random.split(key, 6)
+        conv = dict(batch_norm=False)
+        self.enc1 = layers.ConvBlock(1, c1, 3, 1, 1, key=k[0], **conv)
+        self.enc2 = layers.ConvBlock(c1, c2, 3, 2, 1, key=k[1], **conv)
+        self.enc3 = layers.ConvBlock(c2, c3, 3, 2, 1, key=k[2], **conv)
+        self.dec2 = layers.ConvBlock(c3, c2, 3, 1, 1, key=k[3], **conv)
+        self.dec1 = layers.ConvBlock(2 * c2, c1, 3, 1, 1, key=k[4], **conv)
+        self.out = layers.ConvBlock(2 * c1, 1, 3, 1, 1, batch_norm=False, activation=False,
+                                    key=k[5])  # fmt: skip
+        self.target = target
+
+    def __call__(
+        self,
+        x: Float[ArrayLike, "1 h w"],
+        state: eqx.nn.State,
+        *,
+        key: PRNGKeyArray | None = None,
+        inference: bool = False,
+    ) -> tuple[Float[Array, "1 h w"], eqx.nn.State]:
+        """Logits (pre-sigmoid) of the abstraction map of a grey image in [0, 1]."""
+        del key, inference  # no dropout, no batch norm
+        x = jnp.asarray(x, layers.DTYPE)
+        if x.ndim != 3 or x.shape[0] != 1 or x.shape[1] % 4 or x.shape[2] % 4:
+            raise ValueError(f"x must be (1, h, w) with h, w multiples of 4, got {x.shape}")
+        f1, state = self.enc1(x, state)
+        f2, state = self.enc2(f1, state)
+        f3, state = self.enc3(f2, state)
+        u2, state = self.dec2(_upsample(f3), state)
+        u1, state = self.dec1(_upsample(jnp.concatenate([u2, f2])), state)
+        return self.out(jnp.concatenate([u1, f1]), state)
+
+
+class PoseModel(eqx.Module):
+    """Fig. 87: two abstraction branches on frames k, k+1 + IMU LSTM stack -> Table 5 -> pose."""
+
+    branch_a: AbstractionNet
+    branch_b: AbstractionNet
+    imu: layers.LSTMStack
+    head: layers.MLP
+    pool: tuple[int, int] = eqx.field(static=True)
+    config: str = eqx.field(static=True)
+    resolution: tuple[int, int] = eqx.field(static=True)
+
+    def __init__(self, spec: Spec, config: str, target: str = "edges", *, dropout: float = 0.0,
+                 key: PRNGKeyArray):  # fmt: skip
+        """Args: `spec`, its `config` name, the abstraction `target`, head `dropout`, `key`."""
+        k_abs, k_imu, k_head = jax.random.split(key, 3)
+        # One key for both branches: they start identical (thesis 4.2.2).
+        self.branch_a = AbstractionNet(spec.channels, target, key=k_abs)
+        self.branch_b = AbstractionNet(spec.channels, target, key=k_abs)
+        self.imu = layers.LSTMStack(6, spec.hidden, 3, key=k_imu)
+        n_in = 4 * spec.pool[0] * spec.pool[1] + spec.hidden
+        self.head = layers.MLP(n_in, spec.widths, 6, dropout=dropout, key=k_head)
+        self.pool = (int(spec.pool[0]), int(spec.pool[1]))
+        self.config = config
+        self.resolution = spec.resolution
+
+    def abstract(self, branch: AbstractionNet, frames: Float[ArrayLike, "f h w"],
+                 state: eqx.nn.State) -> Float[Array, "f h w"]:  # fmt: skip
+        """Abstraction probabilities (sigmoid of the logits) of one branch on f frames."""
+        frames = jnp.asarray(frames, layers.DTYPE)
+        logits, _ = jax.vmap(lambda x: branch(x[None], state), out_axes=(0, None))(frames)
+        return jax.nn.sigmoid(logits[:, 0])
+
+    def predict(
+        self,
+        maps: Float[ArrayLike, "4 h w"],
+        imu: Float[ArrayLike, "m 6"],
+        state: eqx.nn.State,
+        *,
+        key: PRNGKeyArray | None = None,
+        inference: bool = False,
+    ) -> tuple[Float[Array, "6"], eqx.nn.State]:
+        """Pose from the four abstraction maps `[A_k, A_k+1, B_k, B_k+1]` and the IMU window."""
+        pooled = adaptive_average(jnp.asarray(maps, layers.DTYPE), self.pool).reshape(-1)
+        imu = jnp.asarray(imu, layers.DTYPE)
+        scale = jnp.asarray([1.0, 1.0, 1.0] + [1.0 / GRAVITY] * 3, layers.DTYPE)
+        code, state = self.imu(imu * scale[None, :], state)
+        return self.head(jnp.concatenate([pooled, code]), state, key=key, inference=inference)
+
+    def __call__(
+        self,
+        stream_a: Float[ArrayLike, "2 h w"],
+        stream_b: Float[ArrayLike, "2 h w"],
+        imu: Float[ArrayLike, "m 6"],
+        state: eqx.nn.State,
+        *,
+        key: PRNGKeyArray | None = None,
+        inference: bool = False,
+    ) -> tuple[Float[Array, "6"], eqx.nn.State]:
+        """Pose `[t (m), so3.log (rad)]` of body k+1 in body k from one pair (unbatched).
+
+        Args:
+            stream_a, stream_b: frames k, k+1 of branch A's and branch B's streams, [0, 1].
+            imu: `[gyro (rad/s), accel (m/s^2)]` samples of `[t_k, t_k+1)`.
+            state: the (empty) model state, passed through.
+            key: dropout key of the head (training with dropout > 0).
+            inference: no dropout.
+        """
+        w, h = self.resolution
+        for name, s in (("stream_a", stream_a), ("stream_b", stream_b)):
+            if jnp.shape(s) != (2, h, w):
+                raise ValueError(f"{name} must have shape (2, {h}, {w}), got {jnp.shape(s)}")
+        maps = jnp.concatenate([self.abstract(self.branch_a, stream_a, state),
+                                self.abstract(self.branch_b, stream_b, state)])  # fmt: skip
+        return self.predict(maps, imu, state, key=key, inference=inference)
+
+
+def tie(model: "PoseModel") -> "PoseModel":
+    """Branch B := branch A (the start of error elimination, thesis 4.2.2).
+
+    Stages 1-2 train and use branch A for both streams ("the two identical models refer to a
+    single ... model"); stage 3 then unfreezes its copy B.
+    """
+    return eqx.tree_at(lambda m: m.branch_b, model, model.branch_a)
+
+
+# --------------------------------------------------------------------------- construction
+
+
+def make(config: str = "small", *, key: PRNGKeyArray, target: str = "edges",
+         dropout: float = 0.0, **overrides: Any) -> tuple[PoseModel, eqx.nn.State]:  # fmt: skip
+    """Build the Fig. 87 model and its (empty) state.
+
+    Args:
+        config: "small" or "faithful" (`CONFIGS`).
+        key: initialisation key (both branches get the same sub-key).
+        target: "edges" (Canny labels) or "keypoints" (GFTT labels).
+        dropout: dropout rate of the dense head (0: the thesis names none for 4.2).
+        **overrides: `Spec` fields to replace (e.g. `hidden=100`, `resolution=(64, 48)`).
+
+    Returns:
+        `(model, state)` from `eqx.nn.make_with_state`.
+    """
+    if config not in CONFIGS:
+        raise ValueError(f"config must be one of {sorted(CONFIGS)}, got {config!r}")
+    bad = set(overrides) - set(Spec._fields)
+    if bad:
+        raise ValueError(f"unknown overrides {sorted(bad)}; valid: {list(Spec._fields)}")
+    spec = CONFIGS[config]._replace(**overrides)
+    w, h = spec.resolution
+    if w % 4 or h % 4 or w < 8 or h < 8:
+        raise ValueError(f"resolution must be multiples of 4 and >= 8, got {spec.resolution}")
+    return eqx.nn.make_with_state(PoseModel)(spec, config, target, dropout=dropout, key=key)
+
+
+def trainable(model: PoseModel, stage: str) -> PoseModel:
+    """`eqx.filter` spec (a pytree of bools) of the leaves a stage trains.
+
+    "abstraction": branch A; "pose": the LSTM stack and the head; "thermal": branch B only
+    (error elimination). Non-array leaves are False.
+    """
+    parts = {"abstraction": ("branch_a",), "pose": ("imu", "head"),
+             "thermal": ("branch_b",)}  # fmt: skip
+    if stage not in parts:
+        raise ValueError(f"stage must be one of {sorted(parts)}, got {stage!r}")
+    spec = jax.tree.map(lambda _: False, model)
+    for name in parts[stage]:
+        sub = jax.tree.map(eqx.is_inexact_array, getattr(model, name))
+
+        def where(m: PoseModel, n: str = name) -> AbstractionNet:
+            return getattr(m, n)
+
+        spec = eqx.tree_at(where, spec, sub)
+    return spec
+
+
+# --------------------------------------------------------------------------- losses
+
+
+def _f32(x: ArrayLike) -> Array:
+    return jnp.asarray(x, layers.DTYPE)
+
+
+def _labels(model: PoseModel, batch: Pairs, modality: str) -> Array:
+    name = ("edges_" if model.branch_a.target == "edges" else "keypoints_") + modality
+    return jnp.asarray(getattr(batch, name))
+
+
+def _branch_logits(branch: AbstractionNet, images: Float[ArrayLike, "n h w"],
+                   state: eqx.nn.State) -> Float[Array, "n h w"]:  # fmt: skip
+    logits, _ = jax.vmap(lambda x: branch(x[None], state), axis_name=layers.BATCH_AXIS,
+                         out_axes=(0, None))(_f32(images))  # fmt: skip
+    return logits[:, 0]
+
+
+def _bce(branch: AbstractionNet, images: Array, labels: Array, state: eqx.nn.State) -> Array:
+    # Per-image class weights (HED's β per image), averaged over the batch.
+    logits = _branch_logits(branch, images, state)
+    return jnp.mean(jax.vmap(losses.balanced_bce)(logits, labels))
+
+
+def _predict(model: PoseModel, state: eqx.nn.State, batch: Pairs, *, thermal: bool,
+             key: PRNGKeyArray | None, inference: bool, detach: bool):  # fmt: skip
+    """Batched poses. thermal=False: branch A on visible for both streams (stages 1-2);
+    thermal=True: A on visible, B on thermal (stage 3). detach: no gradient into the maps."""
+    vis = _f32(batch.visible)
+    n, _, h, w = vis.shape
+    maps_a = model.abstract(model.branch_a, vis.reshape(2 * n, h, w), state).reshape(n, 2, h, w)
+    if thermal:
+        thr = _f32(batch.thermal).reshape(2 * n, h, w)
+        maps_b = model.abstract(model.branch_b, thr, state).reshape(n, 2, h, w)
+    else:
+        maps_b = maps_a  # computed once: B is A in stages 1-2
+    maps = jnp.concatenate([maps_a, maps_b], axis=1)
+    if detach:
+        maps = jax.lax.stop_gradient(maps)
+    imu = _f32(batch.imu)
+
+    def one(mp, m, k):
+        return model.predict(mp, m, state, key=k, inference=inference)
+
+    if key is None:
+        return jax.vmap(lambda mp, m: one(mp, m, None), axis_name=layers.BATCH_AXIS,
+                        out_axes=(0, None))(maps, imu)  # fmt: skip
+    keys = jax.random.split(key, n)
+    return jax.vmap(one, axis_name=layers.BATCH_AXIS, out_axes=(0, None))(maps, imu, keys)
+
+
+def loss_abstraction(model: PoseModel, state: eqx.nn.State, batch: Pairs, *,
+                     key: PRNGKeyArray) -> LossOut:  # fmt: skip
+    """Stage 1: class-balanced BCE of branch A against the visible labels of frame k.
+
+    Returns `(bce, (state, {"bce"}))`; `bce` is the mean of the per-image losses.
+    """
+    del key
+    images, labels = _f32(batch.visible)[:, 0], _labels(model, batch, "visible")
+    bce = _bce(model.branch_a, images, labels, state)
+    return bce, (state, {"bce": bce})
+
+
+def loss_pose(model: PoseModel, state: eqx.nn.State, batch: Pairs, *,
+              key: PRNGKeyArray) -> LossOut:  # fmt: skip
+    """Stage 2: pose loss (eq. 55, λ = 20), branch A on both (visible) streams, maps detached.
+
+    Returns `(pose, (state, {"pose", "pose_t", "pose_r"}))` (mean errors, m and rad).
+    """
+    pred, state = _predict(model, state, batch, thermal=False, key=key, inference=False,
+                           detach=True)  # fmt: skip
+    total, metrics = losses.pose_terms(pred, batch.pose, POSE_LAMBDA)
+    return total, (state, metrics)
+
+
+def loss(model: PoseModel, state: eqx.nn.State, batch: Pairs, *,
+         key: PRNGKeyArray) -> LossOut:  # fmt: skip
+    """Stages 1 and 2 at once (the trainer's loss): `bce + pose`.
+
+    The stop-gradient of `loss_pose` keeps the objectives apart: the branches learn only from
+    the labels, the LSTM and the head only from the poses. Metrics `bce`, `pose`, `pose_t`,
+    `pose_r`.
+    """
+    k1, k2 = jax.random.split(key)
+    bce, (state, m1) = loss_abstraction(model, state, batch, key=k1)
+    pose, (state, m2) = loss_pose(model, state, batch, key=k2)
+    return bce + pose, (state, {**m1, **m2})
+
+
+def loss_thermal(model: PoseModel, state: eqx.nn.State, batch: Pairs, *,
+                 key: PRNGKeyArray) -> LossOut:  # fmt: skip
+    """Stage 3: pose loss with branch B on THERMAL frames, gradients into everything.
+
+    Freeze all but branch B with `trainable(model, "thermal")` (`eliminate_errors`).
+    """
+    pred, state = _predict(model, state, batch, thermal=True, key=key, inference=False,
+                           detach=False)  # fmt: skip
+    total, metrics = losses.pose_terms(pred, batch.pose, POSE_LAMBDA)
+    return total, (state, metrics)
+
+
+def _evaluate(model: PoseModel, state: eqx.nn.State, batch: Pairs, thermal: bool):
+    pred, _ = _predict(model, state, batch, thermal=thermal, key=None, inference=True,
+                       detach=True)  # fmt: skip
+    return losses.pose_metrics(pred, batch.pose, POSE_LAMBDA)
+
+
+def predict(model: PoseModel, state: eqx.nn.State, batch: Pairs, *,
+            thermal: bool = False) -> Float[Array, "n 6"]:  # fmt: skip
+    """Inference poses `[t (m), so3.log (rad)]` of a batch; thermal: branch B on thermal."""
+    pred, _ = _predict(model, state, batch, thermal=thermal, key=None, inference=True,
+                       detach=True)  # fmt: skip
+    return pred
+
+
+def evaluate(model: PoseModel, state: eqx.nn.State, batch: Pairs) -> dict[str, Array]:
+    """Inference metrics of the visible model: `bce` (branch A), `pose`, errors, baseline."""
+    images, labels = _f32(batch.visible)[:, 0], _labels(model, batch, "visible")
+    return {"bce": _bce(model.branch_a, images, labels, state),
+            **_evaluate(model, state, batch, False)}  # fmt: skip
+
+
+def evaluate_thermal(model: PoseModel, state: eqx.nn.State, batch: Pairs) -> dict[str, Array]:
+    """Inference metrics of the multispectral model (A visible, B thermal): pose, baseline."""
+    return _evaluate(model, state, batch, True)
+
+
+def eliminate_errors(
+    model: PoseModel,
+    state: eqx.nn.State,
+    train: Pairs,
+    *,
+    steps: int,
+    key: PRNGKeyArray,
+    learning_rate: float = 1e-3,
+    batch_size: int = 8,
+    valid: Pairs | None = None,
+    progress: bool = False,
+    tie_branches: bool = True,
+) -> Any:
+    """Stage 3: retrain branch B on thermal input by the pose loss alone; all else frozen.
+
+    `tie(model)` (B := A), then `train.fit(loss_thermal, filter_spec=trainable(model,
+    "thermal"))` with Adam: the frozen leaves (branch A, LSTM, head) enter the compiled step
+    as a separate argument and come back bit-identical.
+
+    Args:
+        model, state: a pose model trained on visible (stages 1-2); pass `tie_branches=False` to
+            continue from a branch B of an earlier stage-3 run.
+        train: pairs with thermal images; steps, key, learning_rate, batch_size: the run.
+        valid: optional held-out pairs, validated with `evaluate_thermal`.
+        progress: show a progress bar.
+
+    Returns:
+        `msjax.nets.train.TrainResult` (its `model` is the retrained one).
+    """
+    from msjax.nets import train as trainer  # train imports data only; no cycle, but lazy
+
+    if tie_branches:
+        model = tie(model)
+    return trainer.fit(
+        model, state, loss_thermal, train, steps=steps, optimizer=optax.adam(learning_rate),
+        batch_size=batch_size, key=key, valid=valid,
+        evaluate_fn=None if valid is None else evaluate_thermal,
+        filter_spec=trainable(model, "thermal"), progress=progress, name="abstraction",
+        config=model.config, description="eliminate errors",
+    )  # fmt: skip
+
+
+_Triple = tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]]
+MODELS: dict[str, _Triple] = {"abstraction": (make, loss, evaluate)}
+"""Trainer registry (DESIGN.md §11): stages 1-2 jointly; stage 3 is `eliminate_errors`."""
+
+STAGES: dict[str, tuple[Callable[..., Any], Callable[..., Any]]] = {
+    "abstraction": (loss_abstraction, evaluate),
+    "pose": (loss_pose, evaluate),
+    "thermal": (loss_thermal, evaluate_thermal),
+}
+"""`(loss, evaluate)` per stage; train each with `filter_spec=trainable(model, stage)`."""

@@ -1,0 +1,205 @@
+"""`msjax train MODEL`: train one of the thesis's networks on synthetic grid sequences.
+
+Register with `add_parser(subparsers)`; `run_command(args)` returns the exit code (0; 1 when
+training stopped on a non-finite loss; 2 for bad input or a `faithful` model that does not fit
+in this machine's memory).
+
+MODEL is a key of `msjax.nets.registry.REGISTRY`: flow, deepvio, abstraction,
+autoencoder-alexnet, autoencoder-inception, fusenet, vonet, latentnet, convnet. Each runs its
+stages in order (`registry.run`; e.g. deepvio: flow networks, then the joint pose stage) on the
+recipe's synthetic sequences (`registry.Recipe`: small = traj1 and traj2 without interference,
+2 s, 96x72; the last 20% of pairs held out), with tqdm progress bars, validation and a
+checkpoint `<stage>.eqx` every `every` steps in `--out` (default `./msjax-out/train/MODEL`),
+`--resume` continuing each stage from its checkpoint. It writes `summary.json` there (and to
+`--json PATH`) with at least `model, config, steps, initial_loss, final_loss, validation`, and
+prints a summary: one row per stage (steps, initial and final training loss, the main
+validation metric before and after) and the last stage's validation metrics before / after.
+
+`--config faithful` builds the thesis's layer tables. Before any data is rendered, the memory
+of one training step is estimated from the abstract model (`registry.estimate_memory`: parameters,
+gradients and Adam moments, plus every intermediate of the loss's forward pass kept for the
+backward pass, an upper bound); when it exceeds the memory available (`/proc/meminfo`
+MemAvailable) the command refuses with both numbers (exit 2) instead of swapping or being
+killed. Otherwise it runs, slowly: the faithful recipes are a CPU starting point, not the
+thesis's months of GPU training.
+"""
+
+import argparse
+import json
+import math
+import os
+import pathlib
+from typing import Any
+
+_MAIN_METRIC = ("pose_error_t", "epe", "epe_visible", "loss", "ssim_loss", "pose")
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Register the `train` sub-command on an argparse `subparsers` object (`func=run_command`)."""
+    from msjax.nets.registry import REGISTRY
+
+    p = subparsers.add_parser(
+        "train",
+        help="train a network of thesis chapters 4-5 on synthetic sequences",
+        description=(__doc__ or "").split("\n\n", 2)[2],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "model", metavar="MODEL", choices=list(REGISTRY), help="one of: " + ", ".join(REGISTRY)
+    )
+    p.add_argument(
+        "--config",
+        choices=("small", "faithful"),
+        default="small",
+        help="layer sizes: small (CPU, seconds) or faithful (thesis tables)",
+    )
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="total optimiser steps over all stages (recipe's default)",
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of initialisation, batch order and dropout (0)"
+    )
+    p.add_argument("--data-seed", type=int, default=0, help="world seed of the sequences (0)")
+    p.add_argument(
+        "--sequences",
+        default=None,
+        help="comma-separated synthetic grid sequences (recipe's default)",
+    )
+    p.add_argument("--duration", type=float, default=None, help="seconds per sequence")
+    p.add_argument("--batch-size", type=int, default=None, help="pairs per step")
+    p.add_argument("--lr", type=float, default=None, help="initial learning rate")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="folder for checkpoints and summary.json (./msjax-out/train/MODEL)",
+    )
+    p.add_argument(
+        "--resume", action="store_true", help="continue every stage from its checkpoint in --out"
+    )
+    p.add_argument("--json", default=None, metavar="PATH", help="also write the summary here")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run_command)
+    return p  # fmt: skip
+
+
+def _fail(message: str) -> int:
+    import sys
+
+    print(f"msjax train: {message}", file=sys.stderr)
+    return 2
+
+
+def _fmt(v: Any) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    return f"{v:.4g}"
+
+
+def _main_metric(metrics: dict[str, float]) -> str | None:
+    return next((m for m in _MAIN_METRIC if m in metrics), None)
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The table `msjax train` prints: per stage steps, training loss first -> last and the
+    main validation metric before -> after; then the last stage's validation metrics."""
+    lines = [
+        f"{summary['model']} ({summary['config']}), {summary['steps']} steps, "
+        f"seed {summary['seed']}: {summary['status']}",
+        f"{'stage':<10} {'steps':>6} {'loss first':>11} {'loss last':>10} "
+        f"{'validation metric':>22} {'before':>9} {'after':>9}",
+    ]
+    for st in summary["stages"]:
+        metric = _main_metric(st["validation"]) or "-"
+        lines.append(
+            f"{st['name']:<10} {st['steps']:>6} {_fmt(st['initial_loss']):>11} "
+            f"{_fmt(st['final_loss']):>10} {metric:>22} "
+            f"{_fmt(st['initial_validation'].get(metric)):>9} "
+            f"{_fmt(st['validation'].get(metric)):>9}"
+        )
+    last = summary["stages"][-1]
+    if last["validation"]:
+        lines.append(f"validation of the last stage ({summary['data']['valid_pairs']} held-out "
+                     "pairs), before -> after:")  # fmt: skip
+        for k, v in last["validation"].items():
+            lines.append(f"  {k:<24} {_fmt(last['initial_validation'].get(k)):>10} -> {_fmt(v)}")
+    return "\n".join(lines)
+
+
+def _mem_available() -> int | None:
+    try:
+        for line in pathlib.Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """Run `msjax train` from parsed arguments; prints the summary; returns the exit code."""
+    from msjax.data import synthetic
+    from msjax.nets import registry
+
+    entry = registry.REGISTRY[args.model]
+    recipe = entry.recipes[args.config]
+    if args.steps is not None and args.steps < 1:
+        return _fail(f"--steps must be >= 1, got {args.steps}")
+    changes: dict[str, Any] = {}
+    if args.sequences is not None:
+        names = tuple(s.strip() for s in args.sequences.split(",") if s.strip())
+        bad = [n for n in names if n not in synthetic.GRID]
+        if bad or not names:
+            return _fail(f"unknown --sequences {bad or args.sequences!r}; valid names: "
+                         + ", ".join(synthetic.GRID))  # fmt: skip
+        changes["sequences"] = names
+    if args.duration is not None:
+        if args.duration <= 0:
+            return _fail(f"--duration must be > 0, got {args.duration}")
+        changes["duration"] = float(args.duration)
+    if args.batch_size is not None:
+        if args.batch_size < 1:
+            return _fail(f"--batch-size must be >= 1, got {args.batch_size}")
+        changes["batch_size"] = int(args.batch_size)
+    if args.lr is not None:
+        if not args.lr > 0:
+            return _fail(f"--lr must be > 0, got {args.lr}")
+        changes["learning_rate"] = float(args.lr)
+    recipe = recipe._replace(**changes)
+    out = pathlib.Path(args.out if args.out is not None else os.path.join(
+        "msjax-out", "train", args.model))  # fmt: skip
+    if args.json is not None and not pathlib.Path(args.json).resolve().parent.is_dir():
+        return _fail(f"folder of --json {args.json} does not exist")
+    if args.resume and not out.is_dir():
+        print(f"msjax train: nothing to resume in {out}; starting afresh")
+    if args.config == "faithful":
+        need = registry.estimate_memory(args.model, "faithful", batch_size=recipe.batch_size)
+        have = _mem_available()
+        if have is not None and need["total"] > have:
+            gib = {k: f"{v / 2**30:.1f} GiB" for k, v in need.items()}
+            return _fail(
+                f"{args.model} faithful needs about {gib['total']} for one training step of "
+                f"batch {recipe.batch_size} (parameters, gradients and Adam moments "
+                f"{gib['optimizer']}, activations up to {gib['activations']}) but "
+                f"{have / 2**30:.1f} GiB are available; try a smaller --batch-size or a "
+                "machine with more memory"
+            )
+    try:
+        summary = registry.run(args.model, args.config, steps=args.steps, seed=args.seed,
+                               out=out, resume=args.resume, progress=not args.quiet,
+                               data_seed=args.data_seed, recipe=recipe)  # fmt: skip
+    except (ValueError, ModuleNotFoundError) as e:
+        return _fail(str(e))
+    text = json.dumps(summary, indent=2) + "\n"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(text)
+    if args.json is not None:
+        pathlib.Path(args.json).write_text(text)
+    print(format_summary(summary))
+    print(f"wrote {out / 'summary.json'} and {len(summary['stages'])} checkpoint(s) to {out}")
+    if summary["status"] != "successful":
+        print(f"msjax train: {summary['message']}")
+        return 1
+    return 0
