@@ -1,6 +1,6 @@
 """msjax: multi-spectral visual-inertial odometry as pure, differentiable JAX functions."""
 
-from msjax import ba, data, eval, filters, geometry, vio, vision
+from msjax import ba, data, eval, filters, geometry, nets, vio, vision
 
 __version__ = "0.1.0"
-__all__ = ["__version__", "ba", "data", "eval", "filters", "geometry", "vio", "vision"]
+__all__ = ["__version__", "ba", "data", "eval", "filters", "geometry", "nets", "vio", "vision"]

@@ -12,6 +12,8 @@ Commands that exist today (`msjax --help` lists them):
   EuRoC folder (`--euroc`); prints one table and writes TUM trajectories, PNG plots and
   `summary.json` to `./msjax-out/` (`--out`). Compiled programs are kept in the msjax cache
   (`<cache>/jax`), so a second run compiles little.
+- `msjax train MODEL`: train one of the networks of thesis chapters 4-5 (`msjax.nets`) on
+  rendered synthetic sequences, with checkpoints, `--resume` and a JSON summary.
 """
 
 import argparse
@@ -288,9 +290,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     from msjax import montecarlo
     from msjax.eval import command as eval_command
+    from msjax.nets import command as train_command
 
     eval_command.add_parser(sub)
     montecarlo.add_parser(sub)
+    train_command.add_parser(sub)
     return parser
 
 
