@@ -8,7 +8,7 @@ MODEL is a key of `msjax.nets.registry.REGISTRY`: flow, deepvio, abstraction,
 autoencoder-alexnet, autoencoder-inception, fusenet, vonet, latentnet, convnet. Each runs its
 stages in order (`registry.run`; e.g. deepvio: flow networks, then the joint pose stage) on the
 recipe's synthetic sequences (`registry.Recipe`: small = traj1 and traj2 without interference,
-2 s, 96x72; the last 20% of pairs held out), with tqdm progress bars, validation and a
+2 s, 96x72; the last 20% of each sequence held out), with tqdm progress bars, validation and a
 checkpoint `<stage>.eqx` every `every` steps in `--out` (default `./msjax-out/train/MODEL`),
 `--resume` continuing each stage from its checkpoint. It writes `summary.json` there (and to
 `--json PATH`) with at least `model, config, steps, initial_loss, final_loss, validation`, and

@@ -220,13 +220,16 @@ def _assemble(a: dict[str, np.ndarray], stride: int) -> Pairs:
     )  # fmt: skip
 
 
-def _concatenate(parts: Sequence[Pairs]) -> Pairs:
+# --------------------------------------------------------------------------- public API
+
+
+def concatenate(parts: Sequence[Pairs]) -> Pairs:
+    """The pairs of `parts` one after the other (numpy arrays)."""
+    if not parts:
+        raise ValueError("concatenate needs at least one Pairs")
     if len(parts) == 1:
         return parts[0]
     return Pairs(*(np.concatenate(xs, 0) for xs in zip(*parts, strict=True)))
-
-
-# --------------------------------------------------------------------------- public API
 
 
 def pairs(
@@ -271,7 +274,7 @@ def pairs(
     if duration <= 0:
         raise ValueError(f"duration must be positive, got {duration}")
     res = (int(resolution[0]), int(resolution[1]))
-    return _concatenate([
+    return concatenate([
         _assemble(_load_or_build(n, int(seed), float(duration), res, cache), int(stride))
         for n in names
     ])  # fmt: skip

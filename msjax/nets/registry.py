@@ -32,9 +32,8 @@ class Recipe(NamedTuple):
     """Default data and optimisation of one model in one configuration (`msjax train`).
 
     Attributes:
-        sequences: synthetic grid sequences rendered by `data.pairs` (in this order; the last
-            `1 - split` of their concatenation is held out, so the held-out pairs come from
-            the end of the last sequence).
+        sequences: synthetic grid sequences rendered by `data.pairs`; the last `1 - split`
+            of each is held out (`load_pairs`).
         duration: seconds per sequence (20 fps: `20 duration - 1` pairs each).
         resolution: image (width, height); the model modules' own `RESOLUTION[config]`.
         batch_size: pairs per step.
@@ -242,10 +241,20 @@ def _summary_losses(history: dict[str, list[float]]) -> tuple[float, float]:
 
 
 def load_pairs(recipe: Recipe, *, seed: int = 0) -> tuple[data.Pairs, data.Pairs]:
-    """The (train, valid) pairs of a recipe: `data.pairs` of its sequences, split by time."""
-    p = data.pairs(recipe.sequences, seed=seed, duration=recipe.duration,
-                   resolution=recipe.resolution)  # fmt: skip
-    return data.split(p, recipe.split)
+    """The (train, valid) pairs of a recipe: each sequence's `data.pairs` split by time (the
+    last `1 - split` of every sequence held out), then concatenated.
+
+    Holding out the end of every sequence, not the end of the last one, makes the validation
+    see the recipe's whole range of motion: the last 0.4 s of `traj2-none-empty` alone hardly
+    rotates (mean 0.003 rad per pair), so a model that learnt the rotations of the training
+    part scored worse than predicting zero rotation there.
+    """
+    parts = [
+        data.split(data.pairs([name], seed=seed, duration=recipe.duration,
+                              resolution=recipe.resolution), recipe.split)
+        for name in recipe.sequences
+    ]  # fmt: skip
+    return (data.concatenate([t for t, _ in parts]), data.concatenate([v for _, v in parts]))
 
 
 def run(

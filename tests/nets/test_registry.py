@@ -2,6 +2,7 @@
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from msjax.nets import registry
@@ -37,3 +38,22 @@ def test_memory_estimate_counts_intermediates():
     # The body's one (1000,) intermediate, kept once per iteration, plus the scan's output.
     jaxpr = jax.make_jaxpr(g)(jnp.zeros(1000, jnp.float32)).jaxpr
     assert registry._jaxpr_bytes(jaxpr) == 5 * 4000 + 4000
+
+
+def test_load_pairs_holds_out_the_end_of_every_sequence(monkeypatch):
+    # Stand-in for the renderer: sequence i's pairs carry pose[:, 0] = 100 i + time index.
+    from msjax.nets import data
+
+    def fake_pairs(names, *, seed, duration, resolution):
+        (name,) = names
+        i = ("a", "b").index(name)
+        p = data.random_pairs(10, key=jax.random.key(i), resolution=(16, 12))
+        pose = np.array(p.pose)
+        pose[:, 0] = 100 * i + np.arange(10)
+        return p._replace(pose=pose)
+
+    monkeypatch.setattr(data, "pairs", fake_pairs)
+    recipe = registry.Recipe(("a", "b"), 1.0, (16, 12), 4, 1e-3, 10, split=0.8)
+    train, valid = registry.load_pairs(recipe)
+    np.testing.assert_array_equal(train.pose[:, 0], [*range(8), *range(100, 108)])
+    np.testing.assert_array_equal(valid.pose[:, 0], [8, 9, 108, 109])
