@@ -78,6 +78,8 @@ _SHARDED = textwrap.dedent(
 )
 
 
+# Slow: compiles the sharded study on a device mesh, ~35 s on 2 cores.
+@pytest.mark.slow
 def test_sharded_matches_unsharded():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
                JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu")  # fmt: skip

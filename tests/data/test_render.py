@@ -167,6 +167,8 @@ def test_interference_removes_features_in_its_modality_only():
     assert np.mean(clean.cameras["visible_left"].images[(a + b) // 2] == 255) < 0.001
 
 
+# Slow: compiles the renderer twice more (sub-frame blur and float32), ~45 s on 2 cores.
+@pytest.mark.slow
 def test_motion_blur_and_float32_render():
     seq = synthetic.sequence("traj3-none-empty", duration=1.0, resolution=(64, 48), cache=False,
                              motion_blur=3)  # fmt: skip
