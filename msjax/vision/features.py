@@ -197,16 +197,25 @@ def _hog(img: np.ndarray, points: np.ndarray, cell: int, fold: bool) -> np.ndarr
     mag, ang = mag.reshape(n, size, size), ang.reshape(n, size, size)  # angle in [0, 2 pi)
     # Angle in [0, 2 pi) -> bin position in [0, BINS) (folded: [0, 2 BINS), i.e. orientation
     # modulo pi after the wrap below). BINS = 8, so "& 7" is the cyclic wrap of bin indices.
-    pos = ang * np.float32(_BINS / (np.pi if fold else 2.0 * np.pi))
-    b0 = pos.astype(np.intp)  # floor, pos >= 0
-    frac = pos - b0
-    b1 = (b0 + 1) & (_BINS - 1)
-    b0 &= _BINS - 1
+    # Everything stays float32 / in place until the histogram (this function is the front-end's
+    # largest numpy cost).
+    pos = ang.reshape(n, size * size) * np.float32(_BINS / (np.pi if fold else 2.0 * np.pi))
+    b0f = np.floor(pos)
     win, cell_idx = _layout(size, cell)
-    wmag = mag * win[None]
-    base = (np.arange(n, dtype=np.intp)[:, None, None] * (_CELLS * _CELLS) + cell_idx[None]) * _BINS
-    hist = np.bincount((base + b0).ravel(), (wmag * (1.0 - frac)).ravel(), n * DESCRIPTOR_SIZE)
-    hist += np.bincount((base + b1).ravel(), (wmag * frac).ravel(), n * DESCRIPTOR_SIZE)
+    w0 = mag.reshape(n, size * size) * win.reshape(1, -1)  # Gaussian-weighted magnitude
+    w1 = pos - b0f  # the upper bin's share
+    w1 *= w0
+    w0 -= w1
+    b0 = b0f.astype(np.intp)
+    b1 = b0 + 1
+    b0 &= _BINS - 1
+    b1 &= _BINS - 1
+    base = (np.arange(n, dtype=np.intp)[:, None] * (_CELLS * _CELLS) + cell_idx.reshape(1, -1))
+    base *= _BINS
+    b0 += base
+    b1 += base
+    hist = np.bincount(b0.ravel(), w0.ravel(), n * DESCRIPTOR_SIZE)
+    hist += np.bincount(b1.ravel(), w1.ravel(), n * DESCRIPTOR_SIZE)
     d = hist.reshape(n, DESCRIPTOR_SIZE).astype(np.float32)
     return d
 
