@@ -372,36 +372,80 @@ def refine(
     )
 
 
-def _line_scores(
-    image: np.ndarray, template: np.ndarray, row: int, lo: int, hi: int, absolute: bool
+class _WindowVariance:
+    """Pixel variance of the window x window windows of an image, from its integral images."""
+
+    def __init__(self, image: np.ndarray, window: int):
+        self.h = window // 2
+        self.area = float(window * window)
+        # float64 sums: the variance of a flat window is then exactly 0.
+        self.s, self.sq = cv2.integral2(image, sdepth=cv2.CV_64F, sqdepth=cv2.CV_64F)
+
+    def __call__(self, us: np.ndarray, vs: np.ndarray) -> np.ndarray:
+        """Variances of the windows centred on `(us, vs)` (integer arrays of one shape, windows
+        inside the image)."""
+        h = self.h
+        t, b, le, r = vs - h, vs + h + 1, us - h, us + h + 1
+
+        def box(a):
+            return a[b, r] - a[t, r] - a[b, le] + a[t, le]
+
+        mean = box(self.s) / self.area
+        return np.maximum(box(self.sq) / self.area - mean * mean, 0.0)
+
+
+def _row_scores(
+    src: np.ndarray,
+    dst: np.ndarray,
+    dst_var: _WindowVariance,
+    us: np.ndarray,
+    vs: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    h: int,
+    absolute: bool,
 ) -> np.ndarray:
-    # Scores of `template` centred at columns lo..hi of `row` (both inside the image).
-    h = template.shape[0] // 2
-    strip = image[row - h : row + h + 1, lo - h : hi + h + 1]
-    s = cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED)[0]
-    # A textureless stretch of the line (black border, blank wall) has zero variance; OpenCV
-    # then returns 1 or NaN, which must not win.
-    win = cv2.boxFilter(strip * strip, -1, (template.shape[1], template.shape[0]),
-                        normalize=True, borderType=cv2.BORDER_ISOLATED)  # fmt: skip
-    mean = cv2.boxFilter(strip, -1, (template.shape[1], template.shape[0]), normalize=True,
-                         borderType=cv2.BORDER_ISOLATED)  # fmt: skip
-    var = (win - mean * mean)[h, h : h + s.shape[0]]
-    s = np.where(np.isfinite(s) & (var > 1.0), s, 0.0)
+    """(k, L) zero-mean NCC of the src windows at `(us, vs)` with dst windows on row `vs`.
+
+    Column t of row i holds OpenCV's `TM_CCOEFF_NORMED` score of the dst window centred at
+    `(lo_i + t, v_i)`, for `t <= hi_i - lo_i` (`L` is the longest range); the rest of the row,
+    and windows of variance at most 1 (textureless stretch: OpenCV returns 1 or NaN there,
+    which must not win), hold 0. One `matchTemplate` call per row is the work; everything else
+    is vectorised.
+    """
+    k, length = len(us), int(np.max(hi - lo)) + 1
+    s = np.zeros((k, length), np.float32)
+    for i in range(k):
+        u, v, a, b = int(us[i]), int(vs[i]), int(lo[i]), int(hi[i])
+        template = src[v - h : v + h + 1, u - h : u + h + 1]
+        strip = dst[v - h : v + h + 1, a - h : b + h + 1]
+        s[i, : b - a + 1] = cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED)[0]
+    cols = np.minimum(lo[:, None] + np.arange(length)[None, :], hi[:, None])
+    var = dst_var(cols, np.broadcast_to(vs[:, None], cols.shape))
+    s = np.where(np.isfinite(s) & (var > 1.0), s, 0.0).astype(np.float64)
     return np.abs(s) if absolute else s
 
 
-def _peak(s: np.ndarray, exclude: int) -> tuple[int, float, float, float]:
-    # Best index, its score, the best score farther than `exclude` from it, sub-pixel offset.
-    j = int(np.argmax(s))
-    best = float(s[j])
-    rest = np.concatenate([s[: max(0, j - exclude)], s[j + exclude + 1 :]])
-    second = float(rest.max()) if rest.size else 0.0
-    off = 0.0
-    if 0 < j < len(s) - 1:
-        den = s[j - 1] - 2.0 * s[j] + s[j + 1]
-        if den < 0.0:
-            off = float(np.clip(0.5 * (s[j - 1] - s[j + 1]) / den, -0.5, 0.5))
-    return j, best, second, off
+def _peaks(
+    s: np.ndarray, size: np.ndarray, exclude: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per row of `s`, within its first `size` columns: best column, its score, the best score
+    farther than `exclude` columns from it (0 if there is none), and the parabolic sub-pixel
+    offset (0 at either end of the range)."""
+    k, length = s.shape
+    c = np.arange(length)[None, :]
+    rng = c < size[:, None]
+    sm = np.where(rng, s, -np.inf)
+    j = np.argmax(sm, axis=1)
+    r = np.arange(k)
+    best = sm[r, j]
+    far = rng & (np.abs(c - j[:, None]) > exclude)
+    second = np.where(far.any(axis=1), np.where(far, s, -np.inf).max(axis=1), 0.0)
+    s0, s2 = s[r, np.maximum(j - 1, 0)], s[r, np.minimum(j + 1, length - 1)]
+    den = s0 - 2.0 * best + s2
+    curved = (j > 0) & (j < size - 1) & (den < 0.0)
+    off = np.where(curved, 0.5 * (s0 - s2) / np.where(curved, den, -1.0), 0.0)
+    return j, best, second, np.clip(off, -0.5, 0.5)
 
 
 def match_ncc(
@@ -439,6 +483,11 @@ def match_ncc(
     Returns:
         (`StereoMatches` of capacity N with sub-pixel right pixels, scores (N,) float64, 0 for
         rejected rows).
+
+    A corner is matched only if its window lies inside the image and has a pixel standard
+    deviation of at least 1, at least three window centres lie in its disparity range, and the
+    winner is an interior maximum of that range (a maximum at either end is not a peak: the
+    true one may lie outside it). All corners are scored at once (`_row_scores`), in float64.
     """
     left = check_gray(left_image, "left_image").astype(np.float32)
     right = check_gray(right_image, "right_image").astype(np.float32)
@@ -446,9 +495,9 @@ def match_ncc(
     if window < 3 or window % 2 == 0:
         raise ValueError(f"window must be an odd integer >= 3, got {window}")
     n = len(pts)
-    lo_d = np.broadcast_to(np.asarray(min_disparity, np.float64), (n,))
     h = window // 2
     height, width = left.shape
+    lo_d = np.broadcast_to(np.asarray(min_disparity, np.float64), (n,))
     hi_d = np.broadcast_to(
         np.minimum(np.asarray(width if max_disparity is None else max_disparity, np.float64),
                    float(width)),
@@ -457,39 +506,43 @@ def match_ncc(
     out = np.zeros((n, 2))
     score = np.zeros(n)
     ok = np.zeros(n, bool)
-    for i in np.flatnonzero(m):
-        u, v = int(round(pts[i, 0])), int(round(pts[i, 1]))
-        if not (h <= v < height - h and h <= u < width - h):
-            continue
-        lo = max(h, int(np.ceil(u - hi_d[i])))
-        hi = min(width - h - 1, int(np.floor(u - lo_d[i])))
-        if hi - lo < 2:
-            continue
-        template = left[v - h : v + h + 1, u - h : u + h + 1]
-        if float(template.std()) < 1.0:
-            continue
-        s = _line_scores(right, template, v, lo, hi, absolute)
-        j, best, second, off = _peak(s, 3)
-        # A maximum at either end of the searched range is not a peak: the true one may lie
-        # outside it.
-        if not 0 < j < len(s) - 1 or best < min_score:
-            continue
-        if ratio is not None and second >= ratio * best:
-            continue
-        ur = lo + j
-        if max_backcheck is not None:
-            back_t = right[v - h : v + h + 1, ur - h : ur + h + 1]
-            blo = max(h, int(np.ceil(ur + lo_d[i])))
-            bhi = min(width - h - 1, int(np.floor(ur + hi_d[i])))
-            if bhi - blo < 2 or float(back_t.std()) < 1.0:
-                continue
-            jb, *_ = _peak(_line_scores(left, back_t, v, blo, bhi, absolute), 3)
-            if abs(blo + jb - u) > max_backcheck:
-                continue
-        # The corner's own sub-pixel offset carries over to the right pixel.
-        out[i] = (ur + off + (pts[i, 0] - u), pts[i, 1])
-        score[i] = best
-        ok[i] = True
+    u = np.rint(pts[:, 0]).astype(np.intp)
+    v = np.rint(pts[:, 1]).astype(np.intp)
+    var_l = _WindowVariance(left, window)
+    var_r = _WindowVariance(right, window)
+    cand = m & (v >= h) & (v < height - h) & (u >= h) & (u < width - h)
+    lo = np.maximum(h, np.ceil(u - hi_d)).astype(np.intp)
+    hi = np.minimum(width - h - 1, np.floor(u - lo_d)).astype(np.intp)
+    cand &= hi - lo >= 2
+    cand[cand] &= var_l(u[cand], v[cand]) >= 1.0  # window std >= 1
+    idx = np.flatnonzero(cand)
+    if len(idx) == 0:
+        return StereoMatches(np.zeros((n, 2)), out, ok), score
+    s = _row_scores(left, right, var_r, u[idx], v[idx], lo[idx], hi[idx], h, absolute)
+    j, best, second, off = _peaks(s, hi[idx] - lo[idx] + 1, 3)
+    keep = (j > 0) & (j < hi[idx] - lo[idx]) & (best >= min_score)
+    if ratio is not None:
+        keep &= second < ratio * best
+    ur = lo[idx] + j
+    if max_backcheck is not None:
+        vi = v[idx]
+        blo = np.maximum(h, np.ceil(ur + lo_d[idx])).astype(np.intp)
+        bhi = np.minimum(width - h - 1, np.floor(ur + hi_d[idx])).astype(np.intp)
+        back = keep & (bhi - blo >= 2) & (ur >= h) & (ur < width - h)
+        back[back] &= var_r(ur[back], vi[back]) >= 1.0
+        sel = np.flatnonzero(back)
+        if len(sel):
+            sb = _row_scores(right, left, var_l, ur[sel], vi[sel], blo[sel], bhi[sel], h,
+                             absolute)  # fmt: skip
+            jb, *_ = _peaks(sb, bhi[sel] - blo[sel] + 1, 3)
+            back[sel] &= np.abs(blo[sel] + jb - u[idx][sel]) <= max_backcheck
+        keep = back
+    good = idx[keep]
+    # The corner's own sub-pixel offset carries over to the right pixel.
+    out[good, 0] = ur[keep] + off[keep] + (pts[good, 0] - u[good])
+    out[good, 1] = pts[good, 1]
+    score[good] = best[keep]
+    ok[good] = True
     left_out = np.where(ok[:, None], pts, 0.0)
     return StereoMatches(left_out, np.where(ok[:, None], out, 0.0), ok), score
 
