@@ -37,6 +37,7 @@ import hashlib
 import json
 import os
 import pathlib
+import threading
 from typing import NamedTuple
 
 import cv2
@@ -300,8 +301,9 @@ class World:
 
     def frame(self, index: int) -> dict[str, np.ndarray]:
         """The four sensor images of frame `index` as rendered (before FFC freezes)."""
-        if self._last is not None and self._last[0] == index:
-            return self._last[1]
+        last = self._last
+        if last is not None and last[0] == index:
+            return last[1]
         imgs = None
         if self.cache_dir is not None:
             paths = {c: self._path(c, index) for c in CAMERAS}
@@ -318,7 +320,8 @@ class World:
                 for c, im in imgs.items():
                     path = self._path(c, index)
                     path.parent.mkdir(parents=True, exist_ok=True)
-                    tmp = path.with_suffix(f".tmp{os.getpid()}.png")
+                    # Unique per process and thread: two threads may render the same frame.
+                    tmp = path.with_suffix(f".tmp{os.getpid()}-{threading.get_ident()}.png")
                     if not cv2.imwrite(str(tmp), im):
                         raise OSError(f"cannot write cache file {tmp}")
                     os.replace(tmp, path)
@@ -328,8 +331,9 @@ class World:
     def image(self, camera: str, index: int) -> np.ndarray:
         """The image of `camera` at frame `index`, with the thermal FFC freezes applied."""
         src = int(self.source[camera][index] if camera in self.source else index)
-        if self._last is not None and self._last[0] == src:
-            return self._last[1][camera]
+        last = self._last  # one read: front-end threads share this world
+        if last is not None and last[0] == src:
+            return last[1][camera]
         if self.cache_dir is not None:
             # A cached frame: decode only this camera's PNG (a front-end reads one or two of
             # the four per configuration).

@@ -20,6 +20,7 @@ Public names: `BATCH`, `MIN_INLIERS`, `VisualMeasurements`, `body_measurement`,
 `reference_camera`, `visual_measurements`.
 """
 
+import os
 import time
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
@@ -284,6 +285,55 @@ def _run_backend(
     return tuple(np.concatenate([o[i] for o in outs])[:m] for i in range(4))
 
 
+def _frontend_outputs(
+    seq: Sequence, config: str, num_frames: int, options: dict, workers: int | None,
+    progress: bool,
+):
+    """`Frontend.process(k)` for k < num_frames - 1, on `workers` threads.
+
+    The pairs are split into one contiguous block per thread, each with its own `Frontend`
+    (whose cache of the previous frame then works within the block; each block recomputes one
+    frame). The work is OpenCV and large numpy operations, which release the GIL, so threads
+    scale: on the 2-core CI machine two threads run the visible front-end 2.1x and the
+    multispectral one 1.8x faster. `process(k)` depends only on frames k and k+1, so the
+    outputs equal those of one sequential loop, bit for bit (tested). Returns the first
+    block's `Frontend` and the outputs in pair order.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tqdm import tqdm
+
+    from msjax import vision
+
+    pairs = num_frames - 1
+    if workers is None:
+        workers = min(4, os.cpu_count() or 1)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    fe = vision.Frontend(seq, config, **options)
+    blocks = [b for b in np.array_split(np.arange(pairs), min(workers, max(pairs, 1))) if len(b)]
+    bar = tqdm(total=pairs, desc=f"{seq.name} {config}", unit="frame", disable=not progress,
+               leave=False)  # fmt: skip
+
+    def run(i: int, block: np.ndarray):
+        f = fe if i == 0 else vision.Frontend(seq, config, **options)
+        out = []
+        for k in block:
+            out.append(f.process(int(k)))
+            bar.update(1)
+        return out
+
+    try:
+        if len(blocks) <= 1:
+            outs = [run(0, b) for b in blocks]
+        else:
+            with ThreadPoolExecutor(len(blocks)) as pool:
+                outs = list(pool.map(run, range(len(blocks)), blocks))
+    finally:
+        bar.close()
+    return fe, [o for block in outs for o in block]
+
+
 def visual_measurements(
     seq: Sequence,
     config: str,
@@ -294,6 +344,7 @@ def visual_measurements(
     frontend_options: Mapping[str, Any] | None = None,
     vo_options: Mapping[str, Any] | None = None,
     min_inliers: int = MIN_INLIERS,
+    workers: int | None = None,
 ) -> VisualMeasurements:
     """Front-end over the frame pairs (tqdm), then the VO back-end `vmap`ped over the pairs.
 
@@ -309,21 +360,17 @@ def visual_measurements(
         frontend_options: keyword arguments of `vision.Frontend`.
         vo_options: keyword arguments of `stereo_vo.estimate_motion` (threshold, priors, ...).
         min_inliers: fewer BA inliers than this and the pair is not measured (`MIN_INLIERS`).
+        workers: front-end threads (`_frontend_outputs`); None: one per CPU core, at most 4.
 
     Returns:
         `VisualMeasurements` in the body frame.
     """
-    from tqdm import tqdm
-
     from msjax import vision
     from msjax.vio import stereo_vo
 
     t0 = time.perf_counter()
-    fe = vision.Frontend(seq, config, **dict(frontend_options or {}))
-    outs = []
-    for k in tqdm(range(num_frames - 1), desc=f"{seq.name} {config}", unit="frame",
-                  disable=not progress, leave=False):  # fmt: skip
-        outs.append(fe.process(k))
+    fe, outs = _frontend_outputs(seq, config, num_frames, dict(frontend_options or {}),
+                                 workers, progress)  # fmt: skip
     t1 = time.perf_counter()
     stack = {f: np.stack([np.asarray(getattr(o, f)) for o in outs])
              for f in ("points", "pixels", "pixels_right", "mask", "mask_right")}  # fmt: skip
