@@ -372,32 +372,22 @@ def refine(
     )
 
 
-class _WindowVariance:
-    """Pixel variance of the window x window windows of an image, from its integral images."""
-
-    def __init__(self, image: np.ndarray, window: int):
-        self.h = window // 2
-        self.area = float(window * window)
-        # float64 sums: the variance of a flat window is then exactly 0.
-        self.s, self.sq = cv2.integral2(image, sdepth=cv2.CV_64F, sqdepth=cv2.CV_64F)
-
-    def __call__(self, us: np.ndarray, vs: np.ndarray) -> np.ndarray:
-        """Variances of the windows centred on `(us, vs)` (integer arrays of one shape, windows
-        inside the image)."""
-        h = self.h
-        t, b, le, r = vs - h, vs + h + 1, us - h, us + h + 1
-
-        def box(a):
-            return a[b, r] - a[t, r] - a[b, le] + a[t, le]
-
-        mean = box(self.s) / self.area
-        return np.maximum(box(self.sq) / self.area - mean * mean, 0.0)
+def _textured(image: np.ndarray, window: int) -> np.ndarray:
+    """(H, W) bool: the window centred on the pixel lies inside the image and its pixel
+    variance exceeds 1 (float32 box filters, as OpenCV's own normalisation)."""
+    h = window // 2
+    size = (window, window)
+    mean = cv2.boxFilter(image, cv2.CV_32F, size)  # the border rows are cleared below
+    sq = cv2.sqrBoxFilter(image, cv2.CV_32F, size)
+    out = (sq - mean * mean) > 1.0
+    out[:h], out[-h:], out[:, :h], out[:, -h:] = False, False, False, False
+    return out
 
 
 def _row_scores(
     src: np.ndarray,
     dst: np.ndarray,
-    dst_var: _WindowVariance,
+    dst_textured: np.ndarray,
     us: np.ndarray,
     vs: np.ndarray,
     lo: np.ndarray,
@@ -408,42 +398,43 @@ def _row_scores(
     """(k, L) zero-mean NCC of the src windows at `(us, vs)` with dst windows on row `vs`.
 
     Column t of row i holds OpenCV's `TM_CCOEFF_NORMED` score of the dst window centred at
-    `(lo_i + t, v_i)`, for `t <= hi_i - lo_i` (`L` is the longest range); the rest of the row,
-    and windows of variance at most 1 (textureless stretch: OpenCV returns 1 or NaN there,
-    which must not win), hold 0. One `matchTemplate` call per row is the work; everything else
-    is vectorised.
+    `(lo_i + t, v_i)` (its absolute value with `absolute`), for `t <= hi_i - lo_i` (`L` is the
+    longest range), and -inf past the range; a textureless dst window (variance at most 1:
+    OpenCV returns 1 or NaN there, which must not win) scores 0. One `matchTemplate` call per
+    row is the work.
     """
     k, length = len(us), int(np.max(hi - lo)) + 1
-    s = np.zeros((k, length), np.float32)
+    s = np.full((k, length), -np.inf, np.float32)
     for i in range(k):
         u, v, a, b = int(us[i]), int(vs[i]), int(lo[i]), int(hi[i])
         template = src[v - h : v + h + 1, u - h : u + h + 1]
         strip = dst[v - h : v + h + 1, a - h : b + h + 1]
-        s[i, : b - a + 1] = cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED)[0]
-    cols = np.minimum(lo[:, None] + np.arange(length)[None, :], hi[:, None])
-    var = dst_var(cols, np.broadcast_to(vs[:, None], cols.shape))
-    s = np.where(np.isfinite(s) & (var > 1.0), s, 0.0).astype(np.float64)
-    return np.abs(s) if absolute else s
+        r = cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED)[0]
+        r = np.where(dst_textured[v, a : b + 1] & np.isfinite(r), r, 0.0)
+        s[i, : b - a + 1] = np.abs(r) if absolute else r
+    return s.astype(np.float64)
 
 
 def _peaks(
     s: np.ndarray, size: np.ndarray, exclude: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per row of `s`, within its first `size` columns: best column, its score, the best score
-    farther than `exclude` columns from it (0 if there is none), and the parabolic sub-pixel
-    offset (0 at either end of the range)."""
+    """Per row of `s` (`_row_scores`, `size` columns in range): best column, its score, the
+    best score farther than `exclude` columns from it (0 if there is none), and the parabolic
+    sub-pixel offset (0 at either end of the range)."""
     k, length = s.shape
-    c = np.arange(length)[None, :]
-    rng = c < size[:, None]
-    sm = np.where(rng, s, -np.inf)
-    j = np.argmax(sm, axis=1)
     r = np.arange(k)
-    best = sm[r, j]
-    far = rng & (np.abs(c - j[:, None]) > exclude)
-    second = np.where(far.any(axis=1), np.where(far, s, -np.inf).max(axis=1), 0.0)
-    s0, s2 = s[r, np.maximum(j - 1, 0)], s[r, np.minimum(j + 1, length - 1)]
+    j = np.argmax(s, axis=1)
+    best = s[r, j]
+    cols = np.clip(j[:, None] + np.arange(-exclude, exclude + 1)[None, :], 0, length - 1)
+    rest = s.copy()
+    rest[r[:, None], cols] = -np.inf
+    second = rest.max(axis=1)
+    second = np.where(np.isfinite(second), second, 0.0)
+    interior = (j > 0) & (j < size - 1)
+    s0 = np.where(interior, s[r, np.maximum(j - 1, 0)], 0.0)
+    s2 = np.where(interior, s[r, np.minimum(j + 1, length - 1)], 0.0)
     den = s0 - 2.0 * best + s2
-    curved = (j > 0) & (j < size - 1) & (den < 0.0)
+    curved = interior & (den < 0.0)
     off = np.where(curved, 0.5 * (s0 - s2) / np.where(curved, den, -1.0), 0.0)
     return j, best, second, np.clip(off, -0.5, 0.5)
 
@@ -508,17 +499,17 @@ def match_ncc(
     ok = np.zeros(n, bool)
     u = np.rint(pts[:, 0]).astype(np.intp)
     v = np.rint(pts[:, 1]).astype(np.intp)
-    var_l = _WindowVariance(left, window)
-    var_r = _WindowVariance(right, window)
+    tex_l = _textured(left, window)
+    tex_r = _textured(right, window)
     cand = m & (v >= h) & (v < height - h) & (u >= h) & (u < width - h)
     lo = np.maximum(h, np.ceil(u - hi_d)).astype(np.intp)
     hi = np.minimum(width - h - 1, np.floor(u - lo_d)).astype(np.intp)
     cand &= hi - lo >= 2
-    cand[cand] &= var_l(u[cand], v[cand]) >= 1.0  # window std >= 1
+    cand[cand] &= tex_l[v[cand], u[cand]]  # window std >= 1
     idx = np.flatnonzero(cand)
     if len(idx) == 0:
         return StereoMatches(np.zeros((n, 2)), out, ok), score
-    s = _row_scores(left, right, var_r, u[idx], v[idx], lo[idx], hi[idx], h, absolute)
+    s = _row_scores(left, right, tex_r, u[idx], v[idx], lo[idx], hi[idx], h, absolute)
     j, best, second, off = _peaks(s, hi[idx] - lo[idx] + 1, 3)
     keep = (j > 0) & (j < hi[idx] - lo[idx]) & (best >= min_score)
     if ratio is not None:
@@ -529,10 +520,10 @@ def match_ncc(
         blo = np.maximum(h, np.ceil(ur + lo_d[idx])).astype(np.intp)
         bhi = np.minimum(width - h - 1, np.floor(ur + hi_d[idx])).astype(np.intp)
         back = keep & (bhi - blo >= 2) & (ur >= h) & (ur < width - h)
-        back[back] &= var_r(ur[back], vi[back]) >= 1.0
+        back[back] &= tex_r[vi[back], ur[back]]
         sel = np.flatnonzero(back)
         if len(sel):
-            sb = _row_scores(right, left, var_l, ur[sel], vi[sel], blo[sel], bhi[sel], h,
+            sb = _row_scores(right, left, tex_l, ur[sel], vi[sel], blo[sel], bhi[sel], h,
                              absolute)  # fmt: skip
             jb, *_ = _peaks(sb, bhi[sel] - blo[sel] + 1, 3)
             back[sel] &= np.abs(blo[sel] + jb - u[idx][sel]) <= max_backcheck
