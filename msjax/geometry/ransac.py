@@ -1,10 +1,13 @@
 """Batched P3P-RANSAC in JAX: draw all minimal samples at once, solve, score, refine.
 
-`pnp_ransac` is one jitted function (`num_hypotheses`, `min_inliers` and `refine_steps` are
-static; the threshold and confidence are traced), so it `vmap`s over problems of equal padded
-size. The number of hypotheses is fixed by the caller; `required_iterations` (thesis eq. 13)
-and `achieved_confidence` say how many were needed and what confidence the fixed number buys at
-the measured inlier ratio.
+`pnp_ransac` is one jitted function (`num_hypotheses`, `chunk_size`, `min_inliers` and
+`refine_steps` are static; the threshold and confidence are traced), so it `vmap`s over
+problems of equal padded size. It draws minimal samples in chunks of `chunk_size`, all solved
+and scored at once, and stops once the samples drawn reach eq. 13's count at the best
+hypothesis' inlier ratio (adaptive termination, as OpenCV's and every RANSAC since Fischler
+and Bolles), or at `num_hypotheses`. `required_iterations` (thesis eq. 13) and
+`achieved_confidence` say how many were needed and what confidence the samples drawn buy at the
+measured inlier ratio. Under `vmap` the loop runs until every problem of the batch has stopped.
 """
 
 import functools
@@ -92,8 +95,10 @@ class RansacResult(NamedTuple):
         num_inliers: int, `inliers.sum()`.
         inlier_ratio: `num_inliers / (number of valid points)`.
         required_iterations: eq. 13 at `inlier_ratio` for 3-point samples and the confidence.
-        confidence: the confidence achieved by `num_hypotheses` samples at `inlier_ratio`.
+        confidence: the confidence achieved by the samples drawn at `inlier_ratio`.
         status: `RansacStatus`.
+        num_samples: minimal samples drawn (a multiple of the chunk size, at most
+            `num_hypotheses` rounded up to one; 0 when too few points are valid).
     """
 
     pose: se3.Pose
@@ -103,6 +108,7 @@ class RansacResult(NamedTuple):
     required_iterations: Float[Array, ""]
     confidence: Float[Array, ""]
     status: RansacStatus
+    num_samples: Int[Array, ""]
 
 
 def _score(rot: Array, trans: Array, points_w: Array, pixels: Array, camera, mask, thr2):
@@ -144,7 +150,9 @@ def _minimal_samples(key: PRNGKeyArray, mask: Array, count: int) -> Array:
     return order[picks]
 
 
-@functools.partial(jax.jit, static_argnames=("num_hypotheses", "min_inliers", "refine_steps"))
+@functools.partial(
+    jax.jit, static_argnames=("num_hypotheses", "chunk_size", "min_inliers", "refine_steps")
+)
 def pnp_ransac(
     key: PRNGKeyArray,
     points_w: Float[ArrayLike, "n 3"],
@@ -157,6 +165,7 @@ def pnp_ransac(
     confidence: Float[ArrayLike, ""] = 0.9999,
     min_inliers: int = 10,
     refine_steps: int = 5,
+    chunk_size: int = 16,
 ) -> RansacResult:
     """Robust world-to-camera pose from 3D-2D correspondences by batched P3P-RANSAC.
 
@@ -167,21 +176,26 @@ def pnp_ransac(
         camera: pinhole intrinsics (scalar fields).
         mask: (n,) which correspondences are real (padding is False); masked points are never
             sampled, never counted, never inliers.
-        num_hypotheses: minimal samples drawn (static); each gives up to four P3P poses.
+        num_hypotheses: most minimal samples drawn (static); each gives up to four P3P poses.
         threshold_px: inlier threshold on the reprojection error, pixels (traced).
-        confidence: `p` of eq. 13 for the reported `required_iterations` (traced).
+        confidence: `p` of eq. 13, for the termination and the reported
+            `required_iterations` (traced); 1.0 draws all `num_hypotheses`.
         min_inliers: fewest inliers of a successful result (static; at least 4 is enforced).
         refine_steps: Gauss-Newton steps of the final refinement (static).
+        chunk_size: minimal samples solved and scored together per loop step (static, at most
+            `num_hypotheses`). On 200 points with 10 % outliers eq. 13 asks for ~10 samples,
+            so one chunk of 16 ends the search.
 
     Returns:
         `RansacResult`. Status `too_few_points` when fewer than `max(4, min_inliers)` points are
         valid, `no_consensus` when the final pose has fewer than that many inliers; both give
         the identity pose and no inliers.
 
-    Algorithm (thesis §3.2 and eq. 13; Fischler & Bolles 1981 with MSAC scoring): all samples of
-    three distinct valid points are drawn at once (uniformly, without replacement), solved by
-    batched Lambda Twist P3P, and every solution is scored on all points (inlier: in front of
-    the camera and error below the threshold). The lowest MSAC cost wins; it is compared with a
+    Algorithm (thesis §3.2 and eq. 13; Fischler & Bolles 1981 with MSAC scoring): chunks of
+    samples of three distinct valid points are drawn (uniformly, without replacement), solved
+    by batched Lambda Twist P3P, and every solution is scored on all points (inlier: in front of
+    the camera and error below the threshold), until the samples drawn reach eq. 13 at the best
+    inlier ratio so far. The lowest MSAC cost wins; it is compared with a
     DLT pose on its inliers, and the better one is refined by Gauss-Newton on its inliers
     with the inlier set recomputed after each of two rounds. Wrap in `jax.vmap` (with
     `in_axes=(0, 0, 0, None, 0)`) for batches.
@@ -209,19 +223,48 @@ def pnp_ransac(
     thr2 = thr * thr
     n_valid = jnp.sum(m)
 
-    idx = _minimal_samples(key, m, num_hypotheses)
-    sols = p3p(pw[idx], bearings(camera, px)[idx])
-    rot = sols.rotation.reshape(-1, 3, 3)
-    trans = sols.translation.reshape(-1, 3)
-    distinct = (idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])
-    sample_ok = jnp.all(m[idx], axis=-1) & distinct
-    ok = (sols.valid & sample_ok[:, None]).reshape(-1)
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    chunk = min(chunk_size, num_hypotheses)
+    max_chunks = -(-num_hypotheses // chunk)
+    conf = jnp.asarray(confidence, dtype)
 
-    _, cost = _score(rot, trans, pw, px, camera, m, thr2)
-    cost = jnp.where(ok, cost, jnp.inf)
-    best = jnp.argmin(cost)
-    any_ok = ok[best]
-    hyp = se3.Pose(rot[best], trans[best])
+    def draw(carry):
+        i, best_cost, best_rot, best_trans, best_count = carry
+        idx = _minimal_samples(jax.random.fold_in(key, i), m, chunk)
+        sols = p3p(pw[idx], bearings(camera, px)[idx])
+        rot = sols.rotation.reshape(-1, 3, 3)
+        trans = sols.translation.reshape(-1, 3)
+        distinct = (idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])
+        sample_ok = jnp.all(m[idx], axis=-1) & distinct
+        ok = (sols.valid & sample_ok[:, None]).reshape(-1)
+        inl, cost = _score(rot, trans, pw, px, camera, m, thr2)
+        cost = jnp.where(ok, cost, jnp.inf)
+        j = jnp.argmin(cost)
+        better = cost[j] < best_cost
+        return (
+            i + 1,
+            jnp.where(better, cost[j], best_cost),
+            jnp.where(better, rot[j], best_rot),
+            jnp.where(better, trans[j], best_trans),
+            jnp.where(better, jnp.sum(inl[j]), best_count),
+        )
+
+    def more(carry):
+        i, _, _, _, count = carry
+        ratio = count.astype(dtype) / jnp.maximum(n_valid, 1).astype(dtype)
+        # Too few valid points: no sample is drawn (the status is too_few_points anyway).
+        enough = n_valid >= need
+        return enough & (i < max_chunks) & (i * chunk < required_iterations(ratio, 3, conf))
+
+    init = (
+        jnp.zeros((), jnp.int32), jnp.asarray(jnp.inf, dtype), jnp.eye(3, dtype=dtype),
+        jnp.zeros(3, dtype), jnp.zeros((), n_valid.dtype),
+    )  # fmt: skip
+    drawn, best_cost, best_rot, best_trans, _ = jax.lax.while_loop(more, draw, init)
+    num_samples = drawn * chunk
+    any_ok = jnp.isfinite(best_cost)
+    hyp = se3.Pose(best_rot, best_trans)
     hyp_inl, hyp_cost = _score(hyp.rotation[None], hyp.translation[None], pw, px, camera, m, thr2)
 
     # Local optimisation: DLT on the hypothesis' inliers, keep the better of the two.
@@ -256,13 +299,13 @@ def pnp_ransac(
     inl = inl & success
     count = jnp.sum(inl)
     ratio = count.astype(dtype) / jnp.maximum(n_valid, 1).astype(dtype)
-    conf = jnp.asarray(confidence, dtype)
     return RansacResult(
         pose=pose,
         inliers=inl,
         num_inliers=count,
         inlier_ratio=ratio,
         required_iterations=required_iterations(ratio, 3, conf),
-        confidence=achieved_confidence(ratio, 3, jnp.asarray(num_hypotheses, dtype)),
+        confidence=achieved_confidence(ratio, 3, num_samples.astype(dtype)),
         status=status,
+        num_samples=num_samples,
     )

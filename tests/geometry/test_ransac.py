@@ -24,8 +24,8 @@ from msjax.geometry.ransac import (
 
 CAM = PinholeCamera(500.0, 500.0, 320.0, 240.0)
 _BATCH, _N = 200, 200
-# 128 hypotheses: at the measured inlier ratio (~0.43: 50% outliers, and 86% of 1 px-noise
-# inliers fall inside 2 px) eq. 13 asks for ~120 samples at p = 0.9999, and 128 give p > 0.9999.
+# At most 128 hypotheses: at the measured inlier ratio (~0.43: 50% outliers, and 86% of 1 px
+# noise inliers fall inside 2 px) eq. 13 asks for ~120 samples at p = 0.9999.
 _HYP = 128
 
 
@@ -142,7 +142,22 @@ def test_acceptance_50pct_outliers():
     np.testing.assert_allclose(
         np.asarray(res.required_iterations), np.log(1e-4) / np.log(1 - ratio**3), rtol=1e-9
     )
-    np.testing.assert_allclose(np.asarray(res.confidence), 1 - (1 - ratio**3) ** _HYP, rtol=1e-9)
+    drawn = np.asarray(res.num_samples)
+    np.testing.assert_allclose(np.asarray(res.confidence), 1 - (1 - ratio**3) ** drawn, rtol=1e-9)
+    # Adaptive termination in chunks of 16: eq. 13 asks for ~120 samples here, so most
+    # problems draw all 128.
+    assert np.all(drawn % 16 == 0) and drawn.min() >= 16 and drawn.max() == _HYP
+    assert np.median(drawn) >= 96
+    # With 10% outliers the search stops early. Termination uses the best minimal-sample
+    # pose's inliers, before refinement: a pose from 3 noisy points keeps fewer points within
+    # 2 px than the refined one, so eq. 13 asks for 20-60 samples rather than the ~15 of the
+    # final ratio.
+    pw10, px10, rot10, t10, depth10 = _problems(4, outlier_ratio=0.1)
+    res10 = _ransac(0, pw10, px10, np.ones((_BATCH, _N), bool))
+    drawn10 = np.asarray(res10.num_samples)
+    assert np.median(drawn10) <= 48 and drawn10.max() < _HYP
+    rot_deg, trans_pct = _errors(res10, rot10, t10, depth10)
+    assert np.all(_succeeded(res10) & (rot_deg < 0.5) & (trans_pct < 1.0))
     # A different threshold and confidence are traced values: same compiled function.
     _ransac(0, pw, px, np.ones((_BATCH, _N), bool), thr=3.0, conf=0.99)
     assert _batched._cache_size() == 1
@@ -183,6 +198,7 @@ def test_masks_too_few_points_degenerate_and_nan_inputs():
     too_few = np.asarray(RansacStatus.too_few_points._value)
     assert np.all(status[:6] == too_few)
     _assert_failure_unmistakable(res, np.arange(6))
+    assert np.all(np.asarray(res.num_samples)[:6] == 0)  # nothing drawn for them
     inl = np.asarray(res.inliers)
     assert not (inl & ~mask).any()  # masked-out points are never inliers
     assert _succeeded(res)[10:50].all()
