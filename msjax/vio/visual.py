@@ -2,11 +2,12 @@
 
 The VO half of the pipeline (`msjax.vio.pipeline`, DESIGN.md §7): `visual_measurements` runs
 `msjax.vision.Frontend(seq, config).process(k)` for every frame pair (k, k+1) (a Python loop
-with a tqdm bar), then `stereo_vo.estimate_motion` `vmap`ped over the pairs in chunks of
-`BATCH`. Each camera motion `T_c = T_{c_k c_{k+1}}` and its covariance (of δ in
-`T_c = T̂_c Exp(δ)`) becomes the body motion `T_b = T_bc T_c T_bc⁻¹` in the `RelativePose`
-measurement space `z = [R_cᵀ(p - p_c), Log(R_cᵀ R)]`, its covariance `J C Jᵀ` with J the
-`jax.jacfwd` of the exact map (`body_measurement`). A pair whose front-end or VO status is not
+with a tqdm bar, on one thread per core), then `stereo_vo.estimate_motion` over the pairs in
+chunks of `BATCH` (`vmap`ped on accelerators, a sequential `lax.map` on CPU). Each camera
+motion `T_c = T_{c_k c_{k+1}}` and its covariance (of δ in `T_c = T̂_c Exp(δ)`) becomes the
+body motion `T_b = T_bc T_c T_bc⁻¹` in the `RelativePose` measurement space
+`z = [R_cᵀ(p - p_c), Log(R_cᵀ R)]`, its covariance `J C Jᵀ` with J the `jax.jacfwd` of the exact
+map (`body_measurement`). A pair whose front-end or VO status is not
 ok, whose result is not finite or which has fewer than `MIN_INLIERS` BA inliers is not
 measured.
 
@@ -236,7 +237,8 @@ _BACKENDS: dict[tuple, Callable] = {}
 
 
 def _backend(options: tuple):
-    """The jitted, vmapped `estimate_motion` for one set of static options (compiled once)."""
+    """The jitted `estimate_motion` over a batch for one set of static options (compiled once):
+    `jax.vmap` on accelerators, `jax.lax.map` on CPU."""
     if options not in _BACKENDS:
         from msjax.vio import stereo_vo
 
@@ -248,7 +250,21 @@ def _backend(options: tuple):
                 mask_right=mask_right, baseline=baseline, **kwargs,
             )  # fmt: skip
 
-        _BACKENDS[options] = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, None, None)))
+        def batch(keys, points, pixels, mask, pixels_right, mask_right, camera, baseline):
+            if jax.default_backend() != "cpu":
+                return jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, None, None))(
+                    keys, points, pixels, mask, pixels_right, mask_right, camera, baseline
+                )
+            # On CPU a sequential map beats vmap both ways: vmapped while loops (RANSAC, IRLS,
+            # LM) run every problem until the slowest converges and take longer to trace and
+            # compile. On 32 stereo problems of 300 points: 82 vs 118 ms per batch, and
+            # 8.9 vs 14.2 s to trace and compile.
+            def single(x):
+                return one(x[0], x[1], x[2], x[3], x[4], x[5], camera, baseline)
+
+            return jax.lax.map(single, (keys, points, pixels, mask, pixels_right, mask_right))
+
+        _BACKENDS[options] = jax.jit(batch)
     return _BACKENDS[options]
 
 
@@ -346,7 +362,7 @@ def visual_measurements(
     min_inliers: int = MIN_INLIERS,
     workers: int | None = None,
 ) -> VisualMeasurements:
-    """Front-end over the frame pairs (tqdm), then the VO back-end `vmap`ped over the pairs.
+    """Front-end over the frame pairs (tqdm), then the VO back-end batched over the pairs.
 
     The back-end runs on chunks of `BATCH` pairs (one compilation for any length); a pair with
     a front-end status other than ok enters it fully masked (and comes out `too_few_points`).
