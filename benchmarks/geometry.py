@@ -237,8 +237,8 @@ def main():
     print(
         "(success: rotation < 0.5 deg and translation < 1% of the mean depth. cv2 samples 4\n"
         " points for P3P (3 + 1 to pick the solution) or 5 for EPnP, stops early once p is\n"
-        " reached, and re-solves the final inliers with EPnP; msjax always scores all\n"
-        " hypotheses, then DLT + Gauss-Newton on the inliers)"
+        " reached, and re-solves the final inliers with EPnP; msjax draws chunks of 32\n"
+        " P3P samples until eq. 13 is met at p, then DLT + Gauss-Newton on the inliers)"
     )
 
     out = write_results(

@@ -165,7 +165,7 @@ def pnp_ransac(
     confidence: Float[ArrayLike, ""] = 0.9999,
     min_inliers: int = 10,
     refine_steps: int = 5,
-    chunk_size: int = 16,
+    chunk_size: int = 32,
 ) -> RansacResult:
     """Robust world-to-camera pose from 3D-2D correspondences by batched P3P-RANSAC.
 
@@ -183,8 +183,9 @@ def pnp_ransac(
         min_inliers: fewest inliers of a successful result (static; at least 4 is enforced).
         refine_steps: Gauss-Newton steps of the final refinement (static).
         chunk_size: minimal samples solved and scored together per loop step (static, at most
-            `num_hypotheses`). On 200 points with 10 % outliers eq. 13 asks for ~10 samples,
-            so one chunk of 16 ends the search.
+            `num_hypotheses`). On 200 points with 10 % outliers and 1 px noise one or two
+            chunks of 32 end the search; on this CPU 32 beat 16 there (1.1 against 1.6 ms per
+            problem: fewer loop steps of small operations).
 
     Returns:
         `RansacResult`. Status `too_few_points` when fewer than `max(4, min_inliers)` points are

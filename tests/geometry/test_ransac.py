@@ -144,9 +144,9 @@ def test_acceptance_50pct_outliers():
     )
     drawn = np.asarray(res.num_samples)
     np.testing.assert_allclose(np.asarray(res.confidence), 1 - (1 - ratio**3) ** drawn, rtol=1e-9)
-    # Adaptive termination in chunks of 16: eq. 13 asks for ~120 samples here, so most
+    # Adaptive termination in chunks of 32: eq. 13 asks for ~120 samples here, so most
     # problems draw all 128.
-    assert np.all(drawn % 16 == 0) and drawn.min() >= 16 and drawn.max() == _HYP
+    assert np.all(drawn % 32 == 0) and drawn.min() >= 32 and drawn.max() == _HYP
     assert np.median(drawn) >= 96
     # With 10% outliers the search stops early. Termination uses the best minimal-sample
     # pose's inliers, before refinement: a pose from 3 noisy points keeps fewer points within
@@ -155,7 +155,7 @@ def test_acceptance_50pct_outliers():
     pw10, px10, rot10, t10, depth10 = _problems(4, outlier_ratio=0.1)
     res10 = _ransac(0, pw10, px10, np.ones((_BATCH, _N), bool))
     drawn10 = np.asarray(res10.num_samples)
-    assert np.median(drawn10) <= 48 and drawn10.max() < _HYP
+    assert np.median(drawn10) <= 64 and drawn10.max() < _HYP
     rot_deg, trans_pct = _errors(res10, rot10, t10, depth10)
     assert np.all(_succeeded(res10) & (rot_deg < 0.5) & (trans_pct < 1.0))
     # A different threshold and confidence are traced values: same compiled function.
