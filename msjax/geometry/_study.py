@@ -75,6 +75,7 @@ def pnp_ransac_study(
         "translation_error_pct_depth": stats(t_pct),
         "inlier_recall_median": float(np.median(recall)),
         "required_iterations_median": float(np.median(np.asarray(result.required_iterations))),
+        "samples_drawn_median": float(np.median(np.asarray(result.num_samples))),
         "compile_s": compile_s,
         "ms_per_problem": 1e3 * solve_s / trials,
     }
@@ -90,7 +91,8 @@ def format_report(r: dict) -> str:
     lines = [
         f"PnP-RANSAC study: {r['trials']} trials x {r['points']} points, "
         f"{100 * r['outlier_ratio']:.0f}% outliers, {r['noise_px']} px noise, "
-        f"{r['num_hypotheses']} hypotheses, threshold {r['threshold_px']} px, seed {r['seed']} "
+        f"at most {r['num_hypotheses']} hypotheses, threshold {r['threshold_px']} px, "
+        f"seed {r['seed']} "
         f"({r['dtype']})",
         f"  status successful        {r['status_successful']}/{r['trials']}",
         f"  success (<0.5 deg, <1%)  {100 * r['success_rate']:.1f}%",
@@ -100,6 +102,7 @@ def format_report(r: dict) -> str:
         f"p95 {num(tr['p95'], '.4f')}  max {num(tr['max'], '.4f')}",
         f"  inlier recall (median)   {r['inlier_recall_median']:.3f}",
         f"  eq. 13 iterations needed {r['required_iterations_median']:.1f} (median)",
+        f"  samples drawn            {r['samples_drawn_median']:.0f} (median)",
         f"  time                     {r['ms_per_problem']:.2f} ms/problem after "
         f"{r['compile_s']:.1f} s compile",
     ]
