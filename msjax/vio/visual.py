@@ -55,9 +55,12 @@ def body_measurement(
     """A camera motion and its covariance as the body's `RelativePose` measurement.
 
     `T_b = T_bc T_c T_bc⁻¹` (the body at k+1 in the body frame at k), z = `[t_b, Log(R_b)]`.
-    The covariance is pushed through the exact map `δ -> z(T̂_c Exp(δ)) ⊖ z(T̂_c)` (the
-    `RelativePose` residual: translation difference, right rotation error) by `jax.jacfwd`:
-    `R = J C Jᵀ`.
+    The covariance is pushed through the map `δ -> z(T̂_c Exp(δ)) ⊖ z(T̂_c)` (the `RelativePose`
+    residual: translation difference, right rotation error), whose Jacobian at 0 is closed
+    form: `T_bc T̂_c Exp(δ) T_bc⁻¹ = T̂_b Exp(Ad_{T_bc} δ)`, and for `T̂_b Exp(ε)` the translation
+    moves by `R̂_b ε_ρ` and the right rotation error is `ε_φ`, so `J = diag(R̂_b, I) Ad_{T_bc}`
+    and `R = J C Jᵀ` (equal to `jax.jacfwd` of the exact map, tested; the closed form compiles
+    in a tenth of the time).
 
     Args:
         motion: `T_{c_k c_{k+1}}` (x_k = R x_{k+1} + t), camera frame, metres.
@@ -67,18 +70,12 @@ def body_measurement(
     Returns:
         `(z (6,), R (6, 6))` (m and rad). Pure; jit- and vmap-able.
     """
-    model = measurements.RelativePose()
     cov = jnp.asarray(covariance)
-    inv_bc = se3.inverse(body_from_camera)
-
-    def z_of(delta):
-        t_c = se3.compose(motion, se3.exp(delta))
-        t_b = se3.compose(se3.compose(body_from_camera, t_c), inv_bc)
-        return jnp.concatenate([t_b.translation, so3.log(t_b.rotation)])
-
-    zero = jnp.zeros((6,), cov.dtype)
-    z0 = z_of(zero)
-    jac = jax.jacfwd(lambda d: model.residual(z_of(d), z0))(zero)
+    t_b = se3.compose(se3.compose(body_from_camera, motion), se3.inverse(body_from_camera))
+    z0 = jnp.concatenate([t_b.translation, so3.log(t_b.rotation)])
+    r_bc = body_from_camera.rotation
+    top = t_b.rotation @ jnp.concatenate([r_bc, so3.hat(body_from_camera.translation) @ r_bc], 1)
+    jac = jnp.concatenate([top, jnp.concatenate([jnp.zeros_like(r_bc), r_bc], 1)], 0)
     r = jac @ cov @ jac.T
     return z0, 0.5 * (r + r.T)
 

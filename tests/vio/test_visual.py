@@ -39,13 +39,14 @@ def test_body_measurement_is_the_conjugated_motion_and_its_covariance_is_calibra
     deltas = rng.multivariate_normal(np.zeros(6), cov, size=n)
     model = measurements.RelativePose()
 
-    @jax.jit
-    @jax.vmap
-    def residual(d):
+    def exact(d):
         tb_d = se3.compose(se3.compose(t_bc, se3.compose(motion, se3.exp(d))), se3.inverse(t_bc))
         return model.residual(jnp.concatenate([tb_d.translation, so3.log(tb_d.rotation)]), z)
 
-    res = np.asarray(residual(deltas))
+    # The closed-form covariance equals jacfwd of the exact map δ -> z(T̂_c Exp(δ)) ⊖ ẑ.
+    jac = np.asarray(jax.jacfwd(exact)(jnp.zeros(6)))
+    np.testing.assert_allclose(np.asarray(r), jac @ cov @ jac.T, rtol=1e-10, atol=1e-16)
+    res = np.asarray(jax.jit(jax.vmap(exact))(deltas))
     emp = np.cov(res.T)
     scale = np.sqrt(np.outer(np.diag(r), np.diag(r)))
     # Sampling error of a covariance entry ~ sqrt(2 / n) ≈ 0.7% of sqrt(R_ii R_jj); the
