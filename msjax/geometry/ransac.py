@@ -276,11 +276,14 @@ def pnp_ransac(
     chosen_inl = jnp.where(use_dlt, dlt_inl[0], hyp_inl[0])
     # Refine on the inliers and re-select them, twice: the first pass often gains inliers that
     # a noisy minimal-sample pose had missed (as in LO-RANSAC, Chum et al. 2003).
-    refined, inl = chosen, chosen_inl
-    for _ in range(_REFINE_ROUNDS):
-        refined = refine_gauss_newton(refined, pw, px, camera, inl, num_steps=refine_steps)
-        inl = _score(refined.rotation[None], refined.translation[None], pw, px, camera, m, thr2)
-        inl = inl[0][0]
+    def lo_round(_, carry):
+        pose, inl = carry
+        pose = refine_gauss_newton(pose, pw, px, camera, inl, num_steps=refine_steps)
+        inl = _score(pose.rotation[None], pose.translation[None], pw, px, camera, m, thr2)[0][0]
+        return pose, inl
+
+    # A loop rather than two inlined rounds: one copy of the refinement to compile.
+    refined, inl = jax.lax.fori_loop(0, _REFINE_ROUNDS, lo_round, (chosen, chosen_inl))
 
     count = jnp.sum(inl)
     # Enumeration members are typed as their message strings; they are items at runtime.
