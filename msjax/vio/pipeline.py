@@ -212,6 +212,7 @@ def _start_pose(fr: Frames) -> se3.Pose:
 
 
 _INS = jax.jit(lambda x0, g, a, dt: ins.integrate(x0, g, a, dt, method="euler"))
+_INITIAL_STATE = jax.jit(eskf.initial_state)  # one compilation instead of ~40 eager kernels
 
 
 IMU_BUCKET = 1000
@@ -227,14 +228,16 @@ def _pad_inputs(inputs: eskf.RunInputs) -> eskf.RunInputs:
     """Append `_padding` empty steps (dt = 0: skipped by the filter, no measurement, no clone)."""
     pad = _padding(inputs.dt.shape[0])
 
+    # numpy on the host: eager jnp here compiled a kernel per operation on the first call.
     def ext(x):
-        x = jnp.asarray(x)
-        return jnp.concatenate([x, jnp.zeros((pad, *x.shape[1:]), x.dtype)])
+        x = np.asarray(x)
+        return np.concatenate([x, np.zeros((pad, *x.shape[1:]), x.dtype)])
 
-    z_cov = jnp.concatenate(
-        [inputs.z_cov, jnp.broadcast_to(jnp.eye(inputs.z_cov.shape[-1]),
-                                        (pad, *inputs.z_cov.shape[1:]))]
-    )  # fmt: skip
+    z_cov = np.asarray(inputs.z_cov)
+    z_cov = np.concatenate(
+        [z_cov, np.broadcast_to(np.eye(z_cov.shape[-1]), (pad, *z_cov.shape[1:]))]
+    )
+    z_cov = jnp.asarray(z_cov)  # a transfer, not a compiled operation
     return eskf.RunInputs(
         ext(inputs.dt),
         ext(inputs.gyro),
@@ -362,7 +365,7 @@ def run_filter(
         measurements={int(steps[k]): entries[k] for k in range(len(steps))},
         clone_after=clone, slots=s,
     )  # fmt: skip
-    initial = eskf.initial_state(_initial_nominal(fr), jnp.repeat(jnp.asarray(sig), 3))
+    initial = _INITIAL_STATE(_initial_nominal(fr), np.repeat(sig, 3))
     gate = np.asarray(metrics.chi2_ppf(gate_probability, 6.0))
     params = eskf.NoiseParams.from_imu_noise(noise)
     out = _ekf(model)(params, _pad_inputs(inputs), initial, gate)
