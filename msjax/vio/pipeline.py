@@ -233,17 +233,14 @@ def _pad_inputs(inputs: eskf.RunInputs) -> eskf.RunInputs:
         x = np.asarray(x)
         return np.concatenate([x, np.zeros((pad, *x.shape[1:]), x.dtype)])
 
-    z_cov = np.asarray(inputs.z_cov)
-    z_cov = np.concatenate(
-        [z_cov, np.broadcast_to(np.eye(z_cov.shape[-1]), (pad, *z_cov.shape[1:]))]
-    )
-    z_cov = jnp.asarray(z_cov)  # a transfer, not a compiled operation
+    cov = np.asarray(inputs.z_cov)
+    eye = np.broadcast_to(np.eye(cov.shape[-1]), (pad, *cov.shape[1:]))
     return eskf.RunInputs(
         ext(inputs.dt),
         ext(inputs.gyro),
         ext(inputs.accel),
         ext(inputs.z),
-        z_cov,
+        jnp.asarray(np.concatenate([cov, eye])),  # a transfer, not a compiled operation
         ext(inputs.has_measurement),
         ext(inputs.clone_after),
     )
