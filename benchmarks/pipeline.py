@@ -3,9 +3,11 @@
 On the synthetic `traj1-none-empty` sequence (rendered first and cached, so rendering is not
 timed; the front-end does read the cached PNGs, as `msjax run` does), for each configuration:
 
-- front-end (OpenCV, `vision.Frontend.process` over all frame pairs) frames/s;
-- back-end (`stereo_vo.estimate_motion` vmapped over chunks of `visual.BATCH` pairs, plus the
-  body-frame conversion) frames/s, warm (after its compilation);
+- front-end (OpenCV, `vision.Frontend.process` over all frame pairs, on one thread per core as
+  `visual_measurements` runs it) frames/s;
+- back-end (`stereo_vo.estimate_motion` over chunks of `visual.BATCH` pairs: `lax.map` on CPU,
+  `vmap` on accelerators; plus the body-frame conversion) frames/s, warm (after its
+  compilation);
 - EKF (`eskf.run` over the IMU samples with the VO measurements) frames/s, warm;
 - total = pairs / (front-end + back-end + EKF) seconds.
 

@@ -230,16 +230,21 @@ def pnp_ransac(
     max_chunks = -(-num_hypotheses // chunk)
     conf = jnp.asarray(confidence, dtype)
 
+    # The search for the best minimal-sample pose is discrete: no gradient flows through it
+    # (which also keeps reverse-mode differentiation away from its while loop); gradients of
+    # the result flow through the DLT and Gauss-Newton steps that follow.
+    pw_s, px_s, cam_s = jax.lax.stop_gradient((pw, px, camera))
+
     def draw(carry):
         i, best_cost, best_rot, best_trans, best_count = carry
         idx = _minimal_samples(jax.random.fold_in(key, i), m, chunk)
-        sols = p3p(pw[idx], bearings(camera, px)[idx])
+        sols = p3p(pw_s[idx], bearings(cam_s, px_s)[idx])
         rot = sols.rotation.reshape(-1, 3, 3)
         trans = sols.translation.reshape(-1, 3)
         distinct = (idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])
         sample_ok = jnp.all(m[idx], axis=-1) & distinct
         ok = (sols.valid & sample_ok[:, None]).reshape(-1)
-        inl, cost = _score(rot, trans, pw, px, camera, m, thr2)
+        inl, cost = _score(rot, trans, pw_s, px_s, cam_s, m, thr2)
         cost = jnp.where(ok, cost, jnp.inf)
         j = jnp.argmin(cost)
         better = cost[j] < best_cost

@@ -4,9 +4,9 @@ For a `msjax.data.Sequence` and a camera configuration ("visible", "thermal", "m
 "fourway", "union"), `run_sequence` computes three trajectories at the frame times and scores
 them against the ground truth:
 
-- **VO** (`msjax.vio.visual`): the front-end over every frame pair (k, k+1), the VO back-end
-  `vmap`ped over the pairs, each camera motion and its BA covariance converted to a body-frame
-  `RelativePose` measurement. The VO trajectory chains these from the ground-truth pose of
+- **VO** (`msjax.vio.visual`): the front-end over every frame pair (k, k+1) (one thread per
+  core), the VO back-end batched over the pairs, each camera motion and its BA covariance
+  converted to a body-frame `RelativePose` measurement. The VO trajectory chains these from the ground-truth pose of
   frame 0, `p_t = p_{t-1} + R_{t-1} T_vo`, `R_t = R_{t-1} R_vo` (thesis eq. 38-39 as corrected
   in DESIGN.md §16); an unmeasured pair repeats the last measured body motion (constant
   velocity; the identity before the first one).

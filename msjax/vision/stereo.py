@@ -475,10 +475,11 @@ def match_ncc(
         (`StereoMatches` of capacity N with sub-pixel right pixels, scores (N,) float64, 0 for
         rejected rows).
 
-    A corner is matched only if its window lies inside the image and has a pixel standard
-    deviation of at least 1, at least three window centres lie in its disparity range, and the
-    winner is an interior maximum of that range (a maximum at either end is not a peak: the
-    true one may lie outside it). All corners are scored at once (`_row_scores`), in float64.
+    A corner is matched only if its window lies inside the image and has a pixel variance above
+    1, at least three window centres lie in its disparity range, and the winner is an interior
+    maximum of that range (a maximum at either end is not a peak: the true one may lie outside
+    it). The scores come from one `matchTemplate` call per corner (`_row_scores`); the tests on
+    them are vectorised over all corners (`_peaks`).
     """
     left = check_gray(left_image, "left_image").astype(np.float32)
     right = check_gray(right_image, "right_image").astype(np.float32)

@@ -247,3 +247,25 @@ def test_float32_acceptance():
     assert res.pose.rotation.dtype == jnp.float32
     rot_deg, trans_pct = _errors(res, rot, t, depth)
     assert np.mean(_succeeded(res) & (rot_deg < 0.5) & (trans_pct < 1.0)) > 0.99
+
+
+def test_gradient_flows_through_the_refinement_not_the_search():
+    # The hypothesis search is discrete (a while loop under stop_gradient); the pose's
+    # derivative w.r.t. the pixels is that of the DLT and Gauss-Newton steps on the (locally
+    # fixed) inlier set, which central differences of the whole function reproduce.
+    pw, px, *_ = _problems(5, outlier_ratio=0.2, noise_px=0.5)
+    pw, px = pw[0, :60], px[0, :60]
+    mask = np.ones(60, bool)
+
+    def f(p):
+        return pnp_ransac(jax.random.key(0), pw, p, CAM, mask, num_hypotheses=64).pose.translation
+
+    jac = np.asarray(jax.jit(jax.jacrev(f))(jnp.asarray(px)))  # (3, 60, 2)
+    assert np.all(np.isfinite(jac)) and np.abs(jac).max() > 0
+    f_jit = jax.jit(f)
+    eps = 1e-5
+    for i, c in [(30, 0), (45, 1), (59, 0)]:
+        d = np.zeros_like(px)
+        d[i, c] = eps
+        fd = (np.asarray(f_jit(px + d)) - np.asarray(f_jit(px - d))) / (2 * eps)
+        np.testing.assert_allclose(jac[:, i, c], fd, rtol=1e-4, atol=1e-9)
