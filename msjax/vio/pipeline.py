@@ -8,8 +8,8 @@ them against the ground truth:
   core), the VO back-end batched over the pairs, each camera motion and its BA covariance
   converted to a body-frame `RelativePose` measurement. The VO trajectory chains these from
   the ground-truth pose of frame 0, `p_t = p_{t-1} + R_{t-1} T_vo`, `R_t = R_{t-1} R_vo`
-  (thesis eq. 38-39 as corrected in DESIGN.md §16); an unmeasured pair repeats the last measured body motion (constant
-  velocity; the identity before the first one).
+  (thesis eq. 38-39 as corrected in DESIGN.md §16); an unmeasured pair repeats the last
+  measured body motion (constant velocity; the identity before the first one).
 - **INS**: `msjax.filters.ins.integrate` (Euler, DESIGN.md §4) from the ground-truth position,
   attitude and velocity at frame 0 with zero biases (the biases are unknown to a user; the EKF
   estimates them), sampled at the frames' IMU indices.
