@@ -164,6 +164,8 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.frames is not None and args.frames < 2:
         raise SystemExit(f"msjax run: --frames must be >= 2, got {args.frames}")
+    if args.workers is not None and args.workers < 1:
+        raise SystemExit(f"msjax run: --workers must be >= 1, got {args.workers}")
     if args.duration is not None and args.duration <= 0:
         raise SystemExit(f"msjax run: --duration must be > 0, got {args.duration}")
     configs = _config_list(args.config)
@@ -193,7 +195,7 @@ def _run(args: argparse.Namespace) -> int:
     _persistent_compilation_cache()
     result = pipeline.run_sequence(
         seq, configs, frames=args.frames, seed=args.seed, progress=not args.quiet,
-        model=args.model,
+        model=args.model, workers=args.workers,
     )  # fmt: skip
     print(report.format_table(result))
     written = report.write_outputs(result, args.out, json_path=args.json)
@@ -284,6 +286,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--model", choices=("relative", "absolute"), default="relative",
         help="EKF measurement: relative pose by cloning (default) or chained absolute pose",
+    )  # fmt: skip
+    p.add_argument(
+        "--workers", type=int, default=None,
+        help="front-end threads (default: one per CPU core, at most 4)",
     )  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_run)

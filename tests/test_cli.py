@@ -54,6 +54,7 @@ def test_run_help_and_bad_arguments(capsys):
         (["run", "--config", "visible,infrared"], "unknown --config 'infrared'"),
         (["run", "--sequence", "traj9-none-empty"], "unknown sequence"),
         (["run", "--frames", "1"], "--frames must be >= 2"),
+        (["run", "--workers", "0"], "--workers must be >= 1"),
     ):
         with pytest.raises(SystemExit, match=message):
             cli.main(argv)

@@ -491,6 +491,7 @@ def run_sequence(
     vo_options: Mapping[str, Any] | None = None,
     min_inliers: int = MIN_INLIERS,
     measure: Callable[[str], VisualMeasurements] | None = None,
+    workers: int | None = None,
 ) -> dict[str, Any]:
     """INS, VO and EKF for each configuration, scored against the ground truth.
 
@@ -505,6 +506,7 @@ def run_sequence(
         frontend_options, vo_options, min_inliers: passed to `visual_measurements`.
         measure: replaces the front-end + VO back-end: `measure(base_config)` ->
             `VisualMeasurements` (e.g. simulated VO in tests).
+        workers: front-end threads (`visual_measurements`; None: one per core, at most 4).
 
     Returns:
         `{"sequence", "seed", "frames", "results": {config: {"ins"|"vo"|"ekf": {"ate",
@@ -533,7 +535,7 @@ def run_sequence(
                 cache[name] = visual_measurements(
                     seq, name, n, seed=seed, progress=progress,
                     frontend_options=frontend_options, vo_options=vo_options,
-                    min_inliers=min_inliers,
+                    min_inliers=min_inliers, workers=workers,
                 )  # fmt: skip
         return cache[name]
 
