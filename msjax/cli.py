@@ -231,7 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--points", type=int, default=200, help="correspondences per problem (200)")
     p.add_argument("--outliers", type=float, default=0.5, help="outlier fraction (0.5)")
     p.add_argument("--noise", type=float, default=1.0, help="pixel noise sigma, px (1.0)")
-    p.add_argument("--hypotheses", type=int, default=256, help="RANSAC hypotheses (256)")
+    p.add_argument("--hypotheses", type=int, default=256, help="most RANSAC hypotheses (256)")
     p.add_argument("--threshold", type=float, default=2.5, help="inlier threshold, px (2.5)")
     p.add_argument("--seed", type=int, default=0, help="random seed (0)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")

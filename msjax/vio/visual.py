@@ -6,10 +6,9 @@ with a tqdm bar, on one thread per core), then `stereo_vo.estimate_motion` over 
 chunks of `BATCH` (`vmap`ped on accelerators, a sequential `lax.map` on CPU). Each camera
 motion `T_c = T_{c_k c_{k+1}}` and its covariance (of δ in `T_c = T̂_c Exp(δ)`) becomes the
 body motion `T_b = T_bc T_c T_bc⁻¹` in the `RelativePose` measurement space
-`z = [R_cᵀ(p - p_c), Log(R_cᵀ R)]`, its covariance `J C Jᵀ` with J the `jax.jacfwd` of the exact
-map (`body_measurement`). A pair whose front-end or VO status is not
-ok, whose result is not finite or which has fewer than `MIN_INLIERS` BA inliers is not
-measured.
+`z = [R_cᵀ(p - p_c), Log(R_cᵀ R)]`, its covariance `J C Jᵀ` with J the closed-form Jacobian of
+the exact map (`body_measurement`). A pair whose front-end or VO status is not ok, whose result
+is not finite or which has fewer than `MIN_INLIERS` BA inliers is not measured.
 
 Also here: chaining body motions into a trajectory (`compose_trajectory`, thesis eq. 38-39 as
 corrected in DESIGN.md §16) with the constant-velocity fill of unmeasured pairs, the chained

@@ -263,6 +263,9 @@ def test_gradient_flows_through_the_refinement_not_the_search():
     jac = np.asarray(jax.jit(jax.jacrev(f))(jnp.asarray(px)))  # (3, 60, 2)
     assert np.all(np.isfinite(jac)) and np.abs(jac).max() > 0
     f_jit = jax.jit(f)
+    # Central differences at 1e-5 px: truncation ~eps² and rounding ~1e-16 / eps ~ 1e-11 of
+    # the derivative, so 1e-4 relative leaves a wide margin while a wrong or zero gradient
+    # (as through the old, un-stopped search: NaN) fails.
     eps = 1e-5
     for i, c in [(30, 0), (45, 1), (59, 0)]:
         d = np.zeros_like(px)
