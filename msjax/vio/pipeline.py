@@ -78,9 +78,10 @@ TIME_TOLERANCE = 1e-6
 
 INITIAL_SIGMA = {
     # p (m), v (m/s), θ (rad), a_b (m/s²), w_b (rad/s), g (m/s²), each for its three axes.
-    # Synthetic: the start is the ground truth; biases are drawn N(0, 0.02) and N(0, 1e-3)
-    # (`synthetic.sequence`): two standard deviations of those.
-    "msjax.data.synthetic": (1e-3, 0.05, 1e-3, 0.04, 2e-3, 0.0),
+    # Synthetic: the start is the ground truth; biases are drawn N(0, 0.02) (accelerometer)
+    # and N(0, 1e-3) (gyro) (`synthetic.sequence`). The gyro bias prior is that distribution;
+    # the accelerometer's is two standard deviations (README, "EKF initial uncertainty").
+    "msjax.data.synthetic": (1e-3, 0.05, 1e-3, 0.04, 1e-3, 0.0),
     # EuRoC: ADIS16448 gyro biases of up to ~0.08 rad/s (V1_02 ground truth).
     "euroc": (1e-3, 0.05, 1e-3, 0.1, 0.1, 0.0),
 }
