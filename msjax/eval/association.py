@@ -10,9 +10,10 @@ arrays and are pure JAX. Both mirror evo 1.x line by line (`evo/core/sync.py`
 import numpy as np
 
 from msjax.data.sequence import Trajectory
+from msjax.errors import InputError
 
 
-class AssociationError(ValueError):
+class AssociationError(InputError):
     """No pair of timestamps lies within the allowed difference, or no RPE pair exists."""
 
 

@@ -1,0 +1,25 @@
+"""The Python-boundary error vocabulary shared by every floor (DESIGN.md §15).
+
+Inside jit a failure is a status code (each algorithm's `eqx.Enumeration`); at the Python
+boundary (files, arguments, containers built by hand) it is one of these exceptions, whose
+message is one line naming the input (file and line, field or frame) and what is wrong.
+
+- `InputError`: the caller's input is wrong. The command line prints the message on one line
+  and exits with code 2. Subclasses name the kind of input (`msjax.data.DataFormatError` for a
+  malformed file, `msjax.eval.AssociationError` for trajectories that do not pair up).
+- `OutputError`: an output path would overwrite or mix with something the user owns (exit 2).
+
+Anything else escaping a command is an internal failure: exit 1 with a short message, the
+traceback only under `--debug` or `MSJAX_DEBUG=1`.
+"""
+
+
+class InputError(ValueError):
+    """Bad input at the Python boundary; the message names the input and the problem."""
+
+
+class OutputError(InputError):
+    """An output would overwrite or mix with a file or folder the user owns."""
+
+
+__all__ = ["InputError", "OutputError"]
