@@ -593,8 +593,23 @@ def run_command(args: argparse.Namespace) -> int:
         raise SystemExit(f"msjax montecarlo: --runs must be >= 1, got {args.runs}")
     if args.chunk < 1:
         raise SystemExit(f"msjax montecarlo: --chunk must be >= 1, got {args.chunk}")
+    if args.seed < 0:
+        raise SystemExit(f"msjax montecarlo: --seed must be >= 0, got {args.seed}")
+    # Non-finite or absurd numbers are refused here, before any compilation (one line, exit 2
+    # through `msjax.cli.main`); the study's own checks cover their consistency.
+    for option, value, most in (("--seconds", args.seconds, 3600.0),
+                                ("--rate", args.rate, 100_000.0),
+                                ("--vo-rate", args.vo_rate, 1000.0)):  # fmt: skip
+        if not (math.isfinite(value) and 0.0 < value <= most):
+            raise SystemExit(f"msjax montecarlo: {option} must be in (0, {most:g}], got {value}")
+    if args.json is not None and pathlib.Path(args.json).is_dir():
+        raise SystemExit(f"msjax montecarlo: --json {args.json}: is a folder; give a file name")
     if args.json is not None and not pathlib.Path(args.json).parent.is_dir():
         raise SystemExit(f"msjax montecarlo: folder of --json {args.json} does not exist")
+    plot = None if args.plot is None else pathlib.Path(args.plot)
+    if plot is not None and not (plot.is_dir() or str(args.plot).endswith(("/", "\\"))
+                                 or plot.parent.is_dir()):  # fmt: skip
+        raise SystemExit(f"msjax montecarlo: folder of --plot {args.plot} does not exist")
     try:
         result = study(
             jax.random.key(args.seed),
