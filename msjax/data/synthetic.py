@@ -29,6 +29,8 @@ maps from Canny / GFTT on the noise-free, interference-free render.
 Cache: `$MSJAX_CACHE`, else `~/.cache/msjax`, folder `synthetic/<name>-<key>/<camera>/NNNNNN.png`
 where the key hashes (name, seed, resolution, duration, rates, motion blur, `CODE_VERSION`).
 `MSJAX_CACHE=off` or `cache=False` disables it. `render_all(seq)` fills it with a progress bar.
+Entries are written atomically (`msjax.files.atomic_path`); a corrupt one (unreadable PNG, wrong
+size) is reported once as a `msjax.files.CacheWarning`, deleted and rendered again.
 """
 
 import dataclasses
@@ -37,7 +39,6 @@ import hashlib
 import json
 import os
 import pathlib
-import threading
 from typing import NamedTuple
 
 import cv2
@@ -45,6 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from msjax import files
 from msjax.data import render as rnd
 from msjax.data import scene as scn
 from msjax.data import trajectories as trj
@@ -299,32 +301,40 @@ class World:
         assert self.cache_dir is not None
         return self.cache_dir / camera / f"{index:06d}.png"
 
+    def _read_cached(self, camera: str, path: pathlib.Path) -> np.ndarray | None:
+        """The cached image at `path`, or None when it is missing or corrupt (a corrupt entry:
+        unreadable or of the wrong size, is said once, `files.warn_corrupt`, and deleted, so
+        the caller renders and rewrites it)."""
+        if not path.exists():
+            return None
+        im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        w, h = self.rig[camera][2]
+        if im is not None and im.shape[:2] == (h, w):
+            return im
+        problem = "unreadable PNG" if im is None else f"shape {im.shape}, expected {(h, w)}"
+        files.warn_corrupt(path, problem)
+        path.unlink(missing_ok=True)
+        return None
+
     def frame(self, index: int) -> dict[str, np.ndarray]:
         """The four sensor images of frame `index` as rendered (before FFC freezes)."""
         last = self._last
         if last is not None and last[0] == index:
             return last[1]
-        imgs = None
+        imgs: dict[str, np.ndarray] | None = None
         if self.cache_dir is not None:
-            paths = {c: self._path(c, index) for c in CAMERAS}
-            if all(p.exists() for p in paths.values()):
-                imgs = {}
-                for c, p in paths.items():
-                    im = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-                    if im is None:
-                        raise OSError(f"cannot read cached frame {p}")
-                    imgs[c] = im
+            read = {c: self._read_cached(c, self._path(c, index)) for c in CAMERAS}
+            if all(im is not None for im in read.values()):
+                imgs = read  # type: ignore[assignment]
         if imgs is None:
             imgs = self._render(index)
             if self.cache_dir is not None:
                 for c, im in imgs.items():
-                    path = self._path(c, index)
-                    path.parent.mkdir(parents=True, exist_ok=True)
-                    # Unique per process and thread: two threads may render the same frame.
-                    tmp = path.with_suffix(f".tmp{os.getpid()}-{threading.get_ident()}.png")
-                    if not cv2.imwrite(str(tmp), im):
-                        raise OSError(f"cannot write cache file {tmp}")
-                    os.replace(tmp, path)
+                    # Temporary name unique per process and thread (two threads may render
+                    # the same frame), renamed into place: no half-written entry.
+                    with files.atomic_path(self._path(c, index)) as tmp:
+                        if not cv2.imwrite(str(tmp), im):
+                            raise OSError(f"cannot write cache file {tmp}")
         self._last = (index, imgs)
         return imgs
 
@@ -337,11 +347,8 @@ class World:
         if self.cache_dir is not None:
             # A cached frame: decode only this camera's PNG (a front-end reads one or two of
             # the four per configuration).
-            path = self._path(camera, src)
-            if path.exists():
-                im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-                if im is None:
-                    raise OSError(f"cannot read cached frame {path}")
+            im = self._read_cached(camera, self._path(camera, src))
+            if im is not None:
                 return im
         return self.frame(src)[camera]
 

@@ -38,6 +38,8 @@ import jax
 import numpy as np
 from jaxtyping import PyTree
 
+from msjax import files
+
 FORMAT_VERSION = 1
 MAGIC = b"MSJAXCKPT\n"
 _LEN = struct.Struct("<Q")
@@ -140,13 +142,9 @@ def save(
         text = json.dumps(header).encode()
     except TypeError as e:
         raise ValueError(f"checkpoint {path}: meta is not JSON-serialisable ({e})") from None
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(MAGIC + _LEN.pack(len(text)) + text + payload)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    # A temporary sibling renamed over the old file once flushed to disk (`msjax.files`):
+    # an interrupted save leaves the previous checkpoint, never a half-written one.
+    files.atomic_write(path, MAGIC + _LEN.pack(len(text)) + text + payload, fsync=True)
     return path
 
 

@@ -26,7 +26,9 @@ Cache: each sequence's frames and labels go to one uncompressed `.npz` under
 `synthetic.cache_root()/nets/`, keyed by the sequence arguments, `synthetic.CODE_VERSION` and
 this module's `FORMAT_VERSION`, built with float64 enabled (so independent of the caller's
 `jax_enable_x64`); a warm `pairs` call reads the files without building the world.
-`stride` only selects pairs, so it does not enter the key.
+`stride` only selects pairs, so it does not enter the key. Entries are written atomically;
+a corrupt one (truncated, garbage, unreadable) is reported once as a
+`msjax.files.CacheWarning`, deleted and rebuilt.
 
 Public names: `Pairs`, `pairs`, `split`, `batches`, `downsample`, `random_pairs`, `tno_pairs`,
 `FORMAT_VERSION`.
@@ -45,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Bool, Float, PRNGKeyArray
 
+from msjax import files
 from msjax.data import synthetic
 from msjax.geometry import se3, so3
 from msjax.vision import thermal as thermal_norm
@@ -187,20 +190,24 @@ def _load_or_build(name: str, seed: int, duration: float, resolution: tuple[int,
     path = _cache_path(name, seed, duration, resolution) if cache else None
     if path is not None and path.exists():
         try:
-            with np.load(path) as f:
-                return {k: f[k] for k in f.files}
-        except (OSError, ValueError) as e:
-            raise OSError(f"corrupt pairs cache {path} ({e}); delete it to rebuild") from e
+            # allow_pickle=False: a cache file is data, never code (DESIGN §15).
+            with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as f:
+                arrays = {k: f[k] for k in f.files}
+            if not arrays:
+                raise ValueError("no arrays")
+            return arrays
+        except Exception as e:  # truncated, garbage, CRC error (zipfile.BadZipFile), ...
+            # A corrupt entry is said once, deleted and rebuilt: it never breaks later runs.
+            files.warn_corrupt(path, f"{type(e).__name__}: {e}")
+            path.unlink(missing_ok=True)
     # The world (trajectory, IMU, poses) is evaluated in float64 whatever the caller's setting,
     # as in the tests and the CLI, so the data and its cache do not depend on jax_enable_x64.
     with jax.enable_x64(True):
         arrays = _build(name, seed, duration, resolution, cache)
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f"{path.stem}.tmp{os.getpid()}.npz")
         payload: dict[str, Any] = arrays
-        np.savez(tmp, **payload)
-        os.replace(tmp, path)
+        with files.atomic_path(path) as tmp:  # the temporary name keeps the .npz suffix
+            np.savez(tmp, **payload)
     return arrays
 
 
