@@ -14,13 +14,113 @@ Commands that exist today (`msjax --help` lists them):
   (`<cache>/jax`), so a second run compiles little.
 - `msjax train MODEL`: train one of the networks of thesis chapters 4-5 (`msjax.nets`) on
   rendered synthetic sequences, with checkpoints, `--resume` and a JSON summary.
+
+Errors (DESIGN.md §15), the same for every command (`main`): bad input or arguments print one
+line `msjax <command>: <what>: <problem>` on stderr and exit with code 2 (`msjax.errors.InputError`
+and its subclasses, a missing or unreadable input file, an argparse error); any other exception
+is an internal failure: exit 1 and one line, the traceback only with `msjax --debug ...` or
+`MSJAX_DEBUG=1`; Ctrl-C exits 130 (outputs are written atomically, `msjax.files`, so none is left
+half-written). Arguments and output paths are checked before any work starts; the shared
+argparse types (`positive_int`, `finite_float`, ...) reject NaN, Inf and out-of-range values.
+Output folders follow `msjax.files`: a command replaces its own earlier output as a whole, and
+refuses a non-empty folder it did not write unless `--overwrite`.
 """
 
 import argparse
 import json
+import math
+import os
 import platform
 import sys
-from collections.abc import Sequence
+import traceback
+import warnings
+from collections.abc import Callable, Sequence
+from typing import NoReturn
+
+from msjax.errors import InputError
+
+MAX_DURATION = 3600.0
+"""Longest synthetic sequence, s (`--duration`): an hour at 20 fps is 72 000 rendered frames."""
+MAX_SIDE = 4096
+"""Largest side of a synthetic `--resolution`, px."""
+MAX_SEED = 2**32 - 1
+"""Largest `--seed` (seeds are non-negative 32-bit integers)."""
+
+
+def int_range(lo: int | None = None, hi: int | None = None) -> Callable[[str], int]:
+    """An argparse type: an integer in `[lo, hi]` (either bound may be None)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if lo is not None and value < lo:
+            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {value}")
+        if hi is not None and value > hi:
+            raise argparse.ArgumentTypeError(f"must be <= {hi}, got {value}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+positive_int = int_range(1)
+"""An argparse type: an integer >= 1."""
+seed_int = int_range(0, MAX_SEED)
+"""An argparse type: a seed, an integer in [0, 2**32 - 1]."""
+
+
+def finite_float(
+    lo: float | None = None, hi: float | None = None, *, above: bool = False, below: bool = False
+) -> Callable[[str], float]:
+    """An argparse type: a finite float (never NaN or Inf) in `[lo, hi]`.
+
+    `above=True` makes the lower bound strict (`> lo`), `below=True` the upper one (`< hi`).
+    """
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+        if lo is not None and (value <= lo if above else value < lo):
+            raise argparse.ArgumentTypeError(f"must be {'>' if above else '>='} {lo:g}, "
+                                             f"got {text}")  # fmt: skip
+        if hi is not None and (value >= hi if below else value > hi):
+            raise argparse.ArgumentTypeError(f"must be {'<' if below else '<='} {hi:g}, "
+                                             f"got {text}")  # fmt: skip
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+positive_float = finite_float(0.0, above=True)
+"""An argparse type: a finite float > 0."""
+duration_float = finite_float(0.0, MAX_DURATION, above=True)
+"""An argparse type: a synthetic sequence duration, s, in (0, `MAX_DURATION`]."""
+
+
+def grid_name(text: str) -> str:
+    """An argparse type: the name of a synthetic grid sequence (`msjax.data.synthetic.GRID`)."""
+    from msjax.data import synthetic
+
+    if text not in synthetic.GRID:
+        raise argparse.ArgumentTypeError(
+            f"unknown sequence {text!r}; valid names: traj{{1-4}}-{{none,visible,thermal,both}}"
+            "-{empty,objects}, e.g. traj1-none-empty"
+        )
+    return text
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (`msjax run: argument --seed: ...`), exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: {' '.join(message.split())} (see {self.prog} --help)\n")
 
 
 def _info(args: argparse.Namespace) -> int:
@@ -55,10 +155,6 @@ def _info(args: argparse.Namespace) -> int:
 def _ransac(args: argparse.Namespace) -> int:
     from msjax.geometry import _study
 
-    if not 0.0 <= args.outliers < 1.0:
-        raise SystemExit(f"msjax ransac: --outliers must be in [0, 1), got {args.outliers}")
-    if args.points < 4 or args.trials < 1:
-        raise SystemExit("msjax ransac: need --points >= 4 and --trials >= 1")
     report = _study.pnp_ransac_study(
         trials=args.trials,
         num_points=args.points,
@@ -75,31 +171,31 @@ def _ransac(args: argparse.Namespace) -> int:
     return 0
 
 
-def _resolution(text: str) -> tuple[int, int]:
+def resolution(text: str) -> tuple[int, int]:
+    """An argparse type: `WxH` in pixels, each side in [16, `MAX_SIDE`]."""
+    parts = text.strip().lower().split("x")
     try:
-        w, h = (int(v) for v in text.lower().split("x"))
+        if len(parts) != 2:
+            raise ValueError
+        w, h = (int(v) for v in parts)
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"resolution must look like 640x480, got {text!r}"
+            f"resolution must be WIDTHxHEIGHT like 640x480, got {text!r}"
         ) from None
-    if w < 16 or h < 16:
-        raise argparse.ArgumentTypeError(f"resolution must be at least 16x16, got {text!r}")
+    if not (16 <= w <= MAX_SIDE and 16 <= h <= MAX_SIDE):
+        raise argparse.ArgumentTypeError(
+            f"resolution sides must be 16 to {MAX_SIDE} px, got {text!r}"
+        )
     return w, h
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    import os
     import tempfile
 
+    from msjax import files
     from msjax.data import euroc, synthetic
 
-    if args.name not in synthetic.GRID:
-        raise SystemExit(
-            f"msjax simulate: unknown sequence {args.name!r}; valid names: "
-            + ", ".join(synthetic.GRID)
-        )
-    if args.duration is not None and args.duration <= 0:
-        raise SystemExit(f"msjax simulate: --duration must be > 0, got {args.duration}")
+    files.check_output_dir(args.out, command="simulate", overwrite=args.overwrite)
     with tempfile.TemporaryDirectory() as scratch:
         # Frames are rendered once into the cache (or a scratch cache), then copied out by the
         # writer, so each 4-camera frame is rendered exactly once.
@@ -111,7 +207,11 @@ def _simulate(args: argparse.Namespace) -> int:
                 args.name, seed=args.seed, duration=args.duration, resolution=args.resolution
             )
             synthetic.render_all(seq, progress=not args.quiet)
-            base = euroc.write_sequence(seq, args.out)
+            # The folder is written beside its place, then renamed into it: an interrupted
+            # write leaves no half folder, and no earlier run's files sit beside the new ones.
+            with files.atomic_dir(args.out, command="simulate", overwrite=args.overwrite) as tmp:
+                euroc.write_sequence(seq, tmp)
+            base = os.path.join(args.out, "mav0")
         finally:
             if args.no_cache:
                 if previous is None:
@@ -157,35 +257,30 @@ def _persistent_compilation_cache() -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    import os
-
+    from msjax import files
     from msjax.data import euroc, synthetic
     from msjax.vio import pipeline, report
 
-    if args.frames is not None and args.frames < 2:
-        raise SystemExit(f"msjax run: --frames must be >= 2, got {args.frames}")
-    if args.workers is not None and args.workers < 1:
-        raise SystemExit(f"msjax run: --workers must be >= 1, got {args.workers}")
-    if args.duration is not None and args.duration <= 0:
-        raise SystemExit(f"msjax run: --duration must be > 0, got {args.duration}")
     configs = _config_list(args.config)
     for c in configs or ():
         if c not in pipeline.CONFIGS:
-            raise SystemExit(
-                f"msjax run: unknown --config {c!r}; valid: {', '.join(pipeline.CONFIGS)}"
-            )
+            raise InputError(f"unknown --config {c!r}; valid: {', '.join(pipeline.CONFIGS)}")
+    if args.euroc is not None and not os.path.isdir(args.euroc):
+        raise InputError(f"--euroc {args.euroc}: not a folder")
+    # Outputs are checked before the work: a long run never ends with an error about them.
+    inputs = [args.euroc]
+    files.check_output_dir(args.out, command="run", overwrite=args.overwrite, inputs=inputs)
+    if args.json is not None:
+        files.check_output_file(args.json, what="--json", overwrite=args.overwrite,
+                                inputs=inputs)  # fmt: skip
+        if files.is_inside(args.json, args.out):
+            raise InputError(f"--json {args.json}: is inside --out {args.out}, which already "
+                             "holds summary.json")  # fmt: skip
     if args.euroc is not None:
-        if not os.path.isdir(args.euroc):
-            raise SystemExit(f"msjax run: --euroc {args.euroc!r} is not a folder")
         seq = euroc.read_sequence(args.euroc)
         if seq.groundtruth is None or seq.imu is None:
-            raise SystemExit(f"msjax run: {args.euroc} needs imu0/ and ground truth")
+            raise InputError(f"--euroc {args.euroc}: needs imu0/ and ground truth")
     else:
-        if args.sequence not in synthetic.GRID:
-            raise SystemExit(
-                f"msjax run: unknown sequence {args.sequence!r}; valid names: "
-                + ", ".join(synthetic.GRID)
-            )
         duration = RUN_DURATION if args.duration is None else args.duration
         seq = synthetic.sequence(
             args.sequence, seed=args.seed, duration=duration, resolution=args.resolution
@@ -198,15 +293,30 @@ def _run(args: argparse.Namespace) -> int:
         model=args.model, workers=args.workers,
     )  # fmt: skip
     print(report.format_table(result))
-    written = report.write_outputs(result, args.out, json_path=args.json)
+    with files.atomic_dir(args.out, command="run", overwrite=args.overwrite,
+                          inputs=inputs) as tmp:  # fmt: skip
+        written = report.write_outputs(result, tmp)
+    if args.json is not None:
+        files.atomic_write(args.json, report.summary_json(result))
+        written.append(args.json)
     print(f"wrote {len(written)} files to {args.out}")
+    if not report.any_measured(result):
+        print("msjax run: no configuration produced a VO or EKF estimate from any measurement",
+              file=sys.stderr)  # fmt: skip
+        return 1
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    """The `msjax` argument parser (one-line argparse errors, exit code 2, on every command)."""
+    parser = _Parser(
         prog="msjax",
         description="Multi-spectral visual-inertial odometry in JAX.",
+    )
+    parser.add_argument(
+        "--debug",
+        action="store_true",
+        help="print the traceback of an internal error (also MSJAX_DEBUG=1)",
     )
     parser.add_argument(
         "--float32",
@@ -227,13 +337,43 @@ def build_parser() -> argparse.ArgumentParser:
         "runs msjax.geometry.pnp_ransac on all trials in one vmap and prints success rate "
         "and rotation / translation errors.",
     )
-    p.add_argument("--trials", type=int, default=200, help="number of seeded problems (200)")
-    p.add_argument("--points", type=int, default=200, help="correspondences per problem (200)")
-    p.add_argument("--outliers", type=float, default=0.5, help="outlier fraction (0.5)")
-    p.add_argument("--noise", type=float, default=1.0, help="pixel noise sigma, px (1.0)")
-    p.add_argument("--hypotheses", type=int, default=256, help="most RANSAC hypotheses (256)")
-    p.add_argument("--threshold", type=float, default=2.5, help="inlier threshold, px (2.5)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (0)")
+    p.add_argument(
+        "--trials",
+        type=int_range(1, 100_000),
+        default=200,
+        help="number of seeded problems, 1 to 100000 (200)",
+    )
+    p.add_argument(
+        "--points",
+        type=int_range(4, 100_000),
+        default=200,
+        help="correspondences per problem, 4 to 100000 (200)",
+    )
+    p.add_argument(
+        "--outliers",
+        type=finite_float(0.0, 1.0, below=True),
+        default=0.5,
+        help="outlier fraction in [0, 1) (0.5)",
+    )
+    p.add_argument(
+        "--noise",
+        type=finite_float(0.0, 100.0),
+        default=1.0,
+        help="pixel noise sigma, 0 to 100 px (1.0)",
+    )
+    p.add_argument(
+        "--hypotheses",
+        type=int_range(1, 100_000),
+        default=256,
+        help="most RANSAC hypotheses, 1 to 100000 (256)",
+    )
+    p.add_argument(
+        "--threshold",
+        type=finite_float(0.0, 1000.0, above=True),
+        default=2.5,
+        help="inlier threshold, px, > 0 (2.5)",
+    )
+    p.add_argument("--seed", type=seed_int, default=0, help="random seed (0)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=_ransac)
 
@@ -244,12 +384,21 @@ def build_parser() -> argparse.ArgumentParser:
         "both}-{empty,objects} (4 cameras, 200 Hz IMU, ground truth) and writes it as an "
         "EuRoC/ASL folder (PNG images, csv, YAML) that other VIO tools can read.",
     )
-    p.add_argument("name", help="sequence name, e.g. traj1-none-empty")
+    p.add_argument("name", type=grid_name, help="sequence name, e.g. traj1-none-empty")
     p.add_argument("--out", required=True, help="output folder (mav0/ is created inside)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (0)")
-    p.add_argument("--duration", type=float, default=None, help="seconds (preset's own)")
     p.add_argument(
-        "--resolution", type=_resolution, default=None,
+        "--overwrite", action="store_true",
+        help="replace a non-empty --out folder msjax simulate did not write, as a whole",
+    )  # fmt: skip
+    p.add_argument("--seed", type=seed_int, default=0, help="random seed (0)")
+    p.add_argument(
+        "--duration",
+        type=duration_float,
+        default=None,
+        help=f"seconds, at most {MAX_DURATION:g} (preset's own)",
+    )
+    p.add_argument(
+        "--resolution", type=resolution, default=None,
         help="visible WxH (640x480); thermal scales with it",
     )  # fmt: skip
     p.add_argument("--no-cache", action="store_true", help="do not keep rendered frames cached")
@@ -265,22 +414,34 @@ def build_parser() -> argparse.ArgumentParser:
         "folder, prints ATE / RPE / drift per method and configuration, and writes TUM "
         "trajectories, PNG plots and summary.json to --out.",
     )
-    p.add_argument("--sequence", default=RUN_SEQUENCE, help=f"grid name ({RUN_SEQUENCE})")
-    p.add_argument("--seed", type=int, default=0, help="sequence and RANSAC seed (0)")
+    p.add_argument(
+        "--sequence", type=grid_name, default=RUN_SEQUENCE, help=f"grid name ({RUN_SEQUENCE})"
+    )
+    p.add_argument("--seed", type=seed_int, default=0, help="sequence and RANSAC seed (0)")
     p.add_argument("--euroc", default=None, help="run on this EuRoC/ASL folder instead")
     p.add_argument(
         "--config", action="append", default=None,
         help="configuration(s), repeatable or comma-separated (default: all available)",
     )  # fmt: skip
-    p.add_argument("--out", default="msjax-out", help="output folder (./msjax-out)")
-    p.add_argument("--json", default=None, help="also write the summary JSON here")
-    p.add_argument("--frames", type=int, default=None, help="use only the first N frames")
     p.add_argument(
-        "--duration", type=float, default=None,
-        help=f"synthetic sequence length, seconds ({RUN_DURATION:g})",
+        "--out",
+        default="msjax-out",
+        help="output folder (./msjax-out); its own earlier output is replaced",
+    )
+    p.add_argument("--json", default=None, help="also write the summary JSON here")
+    p.add_argument(
+        "--overwrite", action="store_true",
+        help="replace a non-empty --out folder (or --json file) msjax run did not write",
     )  # fmt: skip
     p.add_argument(
-        "--resolution", type=_resolution, default=None,
+        "--frames", type=int_range(2), default=None, help="use only the first N frames (N >= 2)"
+    )
+    p.add_argument(
+        "--duration", type=duration_float, default=None,
+        help=f"synthetic sequence length, seconds, at most {MAX_DURATION:g} ({RUN_DURATION:g})",
+    )  # fmt: skip
+    p.add_argument(
+        "--resolution", type=resolution, default=None,
         help="synthetic visible WxH (640x480); thermal scales with it",
     )  # fmt: skip
     p.add_argument(
@@ -288,7 +449,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="EKF measurement: relative pose by cloning (default) or chained absolute pose",
     )  # fmt: skip
     p.add_argument(
-        "--workers", type=int, default=None,
+        "--workers", type=int_range(1, 256), default=None,
         help="front-end threads (default: one per CPU core, at most 4)",
     )  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -304,15 +465,67 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    import jax
+def _one_line(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
+        text = f"{exc.filename}: {exc.strerror}"
+    else:
+        text = str(exc) or type(exc).__name__
+    return " ".join(text.split())
 
-    jax.config.update("jax_enable_x64", not args.float32)
-    try:
-        return int(args.func(args))
-    except BrokenPipeError:  # output piped into e.g. `head`
-        return 0
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    # One line per warning (a corrupt cache entry, ...), not Python's two-line format.
+    print(f"msjax: warning: {' '.join(str(message).split())}", file=sys.stderr)
+
+
+INPUT_ERRORS = (InputError, FileNotFoundError, IsADirectoryError, NotADirectoryError,
+                PermissionError)  # fmt: skip
+"""Exceptions a command reports as bad input (one line, exit 2)."""
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run `msjax` with `argv` (default `sys.argv[1:]`); returns the exit code.
+
+    0 success; 1 internal failure (one line; the traceback with `--debug` or `MSJAX_DEBUG=1`);
+    2 bad input or arguments (`INPUT_ERRORS`, one line naming the input; argparse errors exit
+    through `SystemExit(2)` from `parse_args`, also one line); 130 interrupted (Ctrl-C).
+    """
+    args = build_parser().parse_args(argv)
+    name = f"msjax {args.command}"
+    debug = args.debug or os.environ.get("MSJAX_DEBUG", "") not in ("", "0")
+
+    def say(text: str) -> None:
+        prefix = f"{name}: "
+        print(text if text.startswith(prefix) else prefix + text, file=sys.stderr)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning
+        try:
+            import jax
+
+            jax.config.update("jax_enable_x64", not args.float32)
+            return int(args.func(args))
+        except BrokenPipeError:  # output piped into e.g. `head`
+            return 0
+        except KeyboardInterrupt:
+            say("interrupted (outputs are written atomically: none is left half-written)")
+            return 130
+        except INPUT_ERRORS as e:
+            if debug:
+                traceback.print_exc()
+            say(_one_line(e))
+            return 2
+        except SystemExit as e:
+            if not isinstance(e.code, str):
+                raise
+            say(_one_line(e))  # a command's `raise SystemExit("msjax x: message")`
+            return 2
+        except Exception as e:
+            if debug:
+                traceback.print_exc()
+            say(f"internal error: {type(e).__name__}: {_one_line(e)} (run with --debug or "
+                "MSJAX_DEBUG=1 for the traceback)")  # fmt: skip
+            return 1
 
 
 if __name__ == "__main__":

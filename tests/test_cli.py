@@ -1,6 +1,8 @@
-"""The command line: help lists the real commands; `ransac` runs the study; bad input exits."""
+"""The command line: help lists the real commands; `ransac` runs the study; the error convention
+(one line, exit 2 for bad input, 1 for internal errors, 130 for Ctrl-C); output ownership."""
 
 import json
+import pathlib
 
 import pytest
 
@@ -34,13 +36,74 @@ def test_ransac_study_json(capsys):
     assert 0.9 < report["inlier_recall_median"] <= 1.0
 
 
-@pytest.mark.parametrize(
-    "argv", [["ransac", "--outliers", "1.5"], ["ransac", "--points", "3"], ["nonsense"]]
-)
-def test_bad_arguments_exit_nonzero(argv):
-    with pytest.raises(SystemExit) as exc:
-        cli.main(argv)
-    assert exc.value.code not in (0, None)
+def _exit(argv, capsys):
+    """(exit code, stderr) of `msjax ARGV` in-process: argparse errors exit through
+    SystemExit(2), everything else is `main`'s return value."""
+    try:
+        code = cli.main(argv)
+    except SystemExit as e:
+        code = e.code
+    return code, capsys.readouterr().err
+
+
+def _one_line(err: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+BAD_NUMBERS = [
+    # (argv, words the one line must contain); each is refused before any work starts.
+    (["ransac", "--hypotheses", "0"], "--hypotheses"),
+    (["ransac", "--noise", "-1"], "--noise"),
+    (["ransac", "--noise", "nan"], "finite"),
+    (["ransac", "--threshold", "inf"], "finite"),
+    (["ransac", "--threshold", "0"], "--threshold"),
+    (["ransac", "--trials", "0"], "--trials"),
+    (["ransac", "--outliers", "1.5"], "--outliers"),
+    (["ransac", "--points", "3"], "--points"),
+    (["ransac", "--seed", "-1"], "--seed"),
+    (["run", "--duration", "nan"], "finite"),
+    (["run", "--duration", "inf"], "finite"),
+    (["run", "--duration", "-1"], "--duration"),
+    (["run", "--duration", "1e9"], "<= 3600"),
+    (["run", "--seed", "-1"], "--seed"),
+    (["run", "--resolution=-160x120"], "16 to 4096"),
+    (["run", "--resolution", "16x16x3"], "WIDTHxHEIGHT"),
+    (["run", "--resolution", "abc"], "WIDTHxHEIGHT"),
+    (["run", "--frames", "1"], "--frames"),
+    (["run", "--workers", "0"], "--workers"),
+    (["run", "--sequence", "traj9-none-empty"], "unknown sequence"),
+    (["simulate", "traj1-none-empty", "--out", "x", "--duration", "nan"], "finite"),
+    (["simulate", "traj1-none-empty", "--out", "x", "--seed", "-3"], "--seed"),
+    (["simulate", "traj9-none-empty", "--out", "x"], "unknown sequence"),
+    (["train", "flow", "--steps", "0"], "--steps"),
+    (["train", "flow", "--lr", "nan"], "finite"),
+    (["train", "flow", "--lr", "-1"], "--lr"),
+    (["train", "flow", "--batch-size", "0"], "--batch-size"),
+    (["train", "flow", "--duration", "inf"], "finite"),
+    (["train", "flow", "--seed", "-1"], "--seed"),
+    (["montecarlo", "--runs", "0"], "--runs"),
+    (["montecarlo", "--seconds", "nan"], "--seconds"),
+    (["montecarlo", "--rate", "inf"], "--rate"),
+    (["montecarlo", "--vo-rate", "-1"], "--vo-rate"),
+    (["montecarlo", "--seconds", "1e9"], "--seconds"),
+    (["montecarlo", "--seed", "-1"], "--seed"),
+    (["eval", "ref.txt", "est.txt", "--delta", "nan"], "--delta"),
+    (["eval", "ref.txt", "est.txt", "--max-diff", "-1"], "--max-diff"),
+    (["eval", "ref.txt", "est.txt", "--offset", "inf"], "--offset"),
+    (["nonsense"], "invalid choice"),
+]
+
+
+@pytest.mark.parametrize("argv,words", BAD_NUMBERS, ids=[" ".join(a) for a, _ in BAD_NUMBERS])
+def test_bad_arguments_one_line_exit_2(argv, words, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code, err = _exit(argv, capsys)
+    line = _one_line(err)
+    assert code == 2 and line.startswith(f"msjax {argv[0]}" if argv[0] != "nonsense" else "msjax")
+    assert words in line
+    assert list(tmp_path.iterdir()) == []  # refused before writing anything
 
 
 def test_run_help_and_bad_arguments(capsys):
@@ -48,16 +111,147 @@ def test_run_help_and_bad_arguments(capsys):
         cli.main(["run", "--help"])
     assert exc.value.code == 0
     out = capsys.readouterr().out
-    for option in ("--sequence", "--seed", "--euroc", "--config", "--out", "--json", "--frames"):
+    for option in ("--sequence", "--seed", "--euroc", "--config", "--out", "--json", "--frames",
+                   "--overwrite"):
         assert option in out
-    for argv, message in (
-        (["run", "--config", "visible,infrared"], "unknown --config 'infrared'"),
-        (["run", "--sequence", "traj9-none-empty"], "unknown sequence"),
-        (["run", "--frames", "1"], "--frames must be >= 2"),
-        (["run", "--workers", "0"], "--workers must be >= 1"),
-    ):
-        with pytest.raises(SystemExit, match=message):
-            cli.main(argv)
+    code, err = _exit(["run", "--config", "visible,infrared"], capsys)
+    assert code == 2 and "unknown --config 'infrared'" in _one_line(err)
+
+
+def test_bad_output_paths_refused_before_work(tmp_path, capsys):
+    (tmp_path / "file").write_text("x")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("precious")
+    for argv, words in (
+        (["run", "--out", str(tmp_path / "file")], "is a file, not a folder"),
+        (["run", "--out", str(tmp_path / "file" / "out")], "is a file, not a folder"),
+        (["run", "--out", str(mine)], "pass --overwrite"),
+        (["run", "--out", str(tmp_path / "o"), "--json", str(tmp_path)], "is a folder"),
+        (["run", "--out", str(tmp_path / "o"), "--json", str(tmp_path / "o" / "s.json")],
+         "inside --out"),
+        (["run", "--euroc", str(tmp_path / "nowhere")], "not a folder"),
+        (["simulate", "traj1-none-empty", "--out", str(mine)], "pass --overwrite"),
+        (["train", "flow", "--out", str(mine)], "pass --overwrite"),
+        (["train", "flow", "--out", str(tmp_path / "t"), "--json", str(tmp_path / "file")],
+         "msjax did not write it"),
+        (["montecarlo", "--json", str(tmp_path)], "is a folder"),
+        (["montecarlo", "--plot", str(tmp_path / "no" / "stem")], "does not exist"),
+    ):  # fmt: skip
+        code, err = _exit(argv, capsys)
+        assert code == 2 and words in _one_line(err), (argv, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "mine"]
+    assert (mine / "notes.txt").read_text() == "precious"
+
+
+def _fake_run(monkeypatch, measured: int):
+    """Replace the synthetic sequence and `run_sequence` by a 3-pose result (no JAX work); VO
+    measured `measured` of 2 pairs."""
+    import numpy as np
+
+    from msjax.data import synthetic
+    from msjax.data.sequence import Trajectory
+    from msjax.eval import plots
+    from msjax.vio import pipeline
+
+    t = np.arange(3.0)
+    traj = Trajectory(t, np.stack([t, t**2, 0 * t], 1), np.tile([1.0, 0, 0, 0], (3, 1)))
+    ok = {"ate": {"rmse": 0.1}, "rpe": None, "drift_percent": 1.0, "status": "ok"}
+    result = {
+        "sequence": "fake", "seed": 0, "frames": 3,
+        "results": {"visible": {
+            "ins": ok,
+            "vo": {**ok, "counts": {"slots": [{"measured": measured, "pairs": 2}]}},
+            "ekf": {**ok, "counts": {"used": [measured]}},
+        }},
+        "trajectories": {"visible": {"ins": traj, "vo": traj, "ekf": traj}},
+        "groundtruth": traj,
+    }  # fmt: skip
+    monkeypatch.setenv("MSJAX_CACHE", "off")
+    monkeypatch.setattr(synthetic, "sequence", lambda *a, **k: object())
+    monkeypatch.setattr(pipeline, "run_sequence", lambda *a, **k: result)
+
+    def fake_plot(*args, **kwargs):
+        pathlib.Path(args[-1]).write_bytes(b"png")
+
+    monkeypatch.setattr(plots, "plot_top_view", fake_plot)
+    monkeypatch.setattr(plots, "plot_axis_errors", fake_plot)
+
+
+def test_run_output_folder_ownership_and_no_measurements(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "msjax-out"
+    # Nothing measured: the status says so, and the command exits 1 after writing the table.
+    _fake_run(monkeypatch, measured=0)
+    assert cli.main(["run", "--config", "visible", "--quiet"]) == 1
+    captured = capsys.readouterr()
+    assert "no measurements" in captured.out and "drift" in captured.out
+    assert "no configuration produced" in _one_line(captured.err)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["results"]["visible"]["vo"]["status"] == "no measurements"
+    assert summary["results"]["visible"]["ins"]["status"] == "ok"
+    # Re-running into its own earlier output (the default ./msjax-out) needs no flag, and
+    # replaces it as a whole: a file left there is gone.
+    (out / "stale.tum").write_text("from an earlier run")
+    _fake_run(monkeypatch, measured=2)
+    assert cli.main(["run", "--config", "visible", "--quiet"]) == 0
+    capsys.readouterr()
+    names = {p.name for p in out.iterdir()}
+    assert "stale.tum" not in names and {"summary.json", "visible_vo.tum"} <= names
+    assert json.loads((out / "summary.json").read_text())["results"]["visible"]["vo"][
+        "status"] == "ok"  # fmt: skip
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["msjax-out"]  # no temporary folder
+    # A foreign non-empty folder: refused, then replaced as a whole with --overwrite.
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "old.txt").write_text("x")
+    code, err = _exit(["run", "--config", "visible", "--out", str(foreign)], capsys)
+    assert code == 2 and "--overwrite" in _one_line(err)
+    assert cli.main(["run", "--config", "visible", "--out", str(foreign), "--overwrite",
+                     "--json", str(tmp_path / "s.json"), "--quiet"]) == 0  # fmt: skip
+    assert not (foreign / "old.txt").exists() and (foreign / "summary.json").exists()
+    # Its own --json file is replaced without a flag; a foreign file is not.
+    assert cli.main(["run", "--config", "visible", "--out", str(foreign),
+                     "--json", str(tmp_path / "s.json"), "--quiet"]) == 0  # fmt: skip
+    (tmp_path / "notes.json").write_text("{}")
+    code, err = _exit(["run", "--config", "visible", "--out", str(foreign), "--json",
+                       str(tmp_path / "notes.json")], capsys)  # fmt: skip
+    assert code == 2 and "msjax did not write it" in _one_line(err)
+
+
+def test_error_convention(monkeypatch, capsys):
+    from msjax.errors import InputError
+
+    def raising(exc):
+        def command(args):
+            raise exc
+
+        return command
+
+    cases = [
+        (RuntimeError("boom\nsecond line"), 1, "msjax info: internal error: RuntimeError: boom"),
+        (InputError("poses.txt line 3: expected 8 columns, got 2"), 2,
+         "msjax info: poses.txt line 3: expected 8 columns, got 2"),
+        (FileNotFoundError(2, "No such file or directory", "gt.csv"), 2,
+         "msjax info: gt.csv: No such file or directory"),
+        (KeyboardInterrupt(), 130, "msjax info: interrupted"),
+        (BrokenPipeError(), 0, None),
+    ]  # fmt: skip
+    for exc, code, start in cases:
+        monkeypatch.setattr(cli, "_info", raising(exc))
+        got, err = _exit(["info"], capsys)
+        assert got == code, exc
+        if start is None:
+            assert err == ""
+        else:
+            assert _one_line(err).startswith(start), err
+    monkeypatch.setattr(cli, "_info", raising(RuntimeError("boom")))
+    assert "--debug" in _exit(["info"], capsys)[1]
+    code, err = _exit(["--debug", "info"], capsys)
+    assert code == 1 and "Traceback" in err and "RuntimeError: boom" in err
+    monkeypatch.setenv("MSJAX_DEBUG", "1")
+    code, err = _exit(["info"], capsys)
+    assert code == 1 and "Traceback" in err
 
 
 @pytest.mark.slow  # compiles the VO back-end and the EKF (~1 min on 2 cores)
@@ -72,7 +266,7 @@ def test_run_writes_table_trajectories_plots_and_json(tmp_path, monkeypatch, cap
     assert "traj1-none-empty (seed 0, 6 frames)" in text and "ATE rmse" in text
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary == json.loads((out / "summary.json").read_text())
-    assert set(summary) == {"sequence", "seed", "frames", "results"}
+    assert set(summary) == {"sequence", "seed", "frames", "results", "msjax"}
     assert summary["sequence"] == "traj1-none-empty" and summary["frames"] == 6
     assert set(summary["results"]) == {"visible", "thermal", "union"}
     for by_method in summary["results"].values():

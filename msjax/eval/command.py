@@ -1,7 +1,12 @@
 """`msjax eval REF EST`: ATE, RPE and KITTI drift of a trajectory file against a reference file.
 
-Register with `add_parser(subparsers)`; `run(args)` returns the exit code (0, or 2 for bad input
-at the boundary: a missing or malformed file, no overlapping timestamps, no RPE pair).
+Register with `add_parser(subparsers)`; `run(args)` returns 0 and raises
+`msjax.errors.InputError` (or `FileNotFoundError`) for bad input at the boundary: a missing or
+malformed file, no overlapping timestamps, no RPE pair; `msjax.cli.main` prints it on one line
+and exits with code 2. Outputs (`--json`, `--plot`) are checked before anything is read: never
+one of the input files, never a folder, and an existing file is replaced only when msjax eval
+wrote it (a marked JSON or PNG, `msjax.files.is_own_file`) or with `--overwrite`; both are
+written atomically.
 
 Pipeline (evo's `evo_ape` / `evo_rpe` defaults): read both files; pair poses by nearest timestamp
 within `--max-diff` (by index when either file is in KITTI format, which has no times); align the
@@ -13,12 +18,14 @@ than 100 m uses `SHORT_SEGMENTS`, 1..8 m).
 
 import argparse
 import json
+import math
 import os
-import sys
 
 import numpy as np
 
+from msjax import files
 from msjax.data.sequence import Trajectory
+from msjax.errors import InputError
 from msjax.eval import association, metrics
 
 FORMATS = ("tum", "kitti", "euroc")
@@ -31,7 +38,9 @@ def _infer_format(path: str) -> str:
 def read_trajectory(path: str, fmt: str) -> Trajectory:
     """Read a trajectory file in the given format with the msjax readers (raises on bad input)."""
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"no such file: {path}")
+        if os.path.isdir(path):
+            raise InputError(f"{path}: is a folder, not a trajectory file")
+        raise InputError(f"{path}: no such file")
     if fmt == "tum":
         from msjax.data import tum
 
@@ -46,7 +55,7 @@ def read_trajectory(path: str, fmt: str) -> Trajectory:
         from msjax.data import euroc
 
         return euroc.read_groundtruth(path).trajectory
-    raise ValueError(f"unknown trajectory format {fmt!r} (expected one of {FORMATS})")
+    raise InputError(f"unknown trajectory format {fmt!r} (expected one of {FORMATS})")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -55,7 +64,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "eval",
         help="ATE / RPE / KITTI drift of an estimated trajectory against a reference",
         description=__doc__.split("\n\n", 2)[2] + "\nExit code 0, or 2 for bad input (a "
-        "missing or malformed file, no overlapping timestamps, no RPE pair)."
+        "missing or malformed file, no overlapping timestamps, no RPE pair, an output that "
+        "is an input or an existing file msjax did not write)."
         if __doc__
         else None,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -79,6 +89,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--offset", type=float, default=0.0, help="time added to EST's stamps, s (0)")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON")
     p.add_argument("--plot", metavar="PATH", help="write a PNG: top view and ATE over time")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --json / --plot file msjax eval did not write")
     p.set_defaults(func=run)
     return p
 
@@ -127,7 +139,7 @@ def evaluate(ref: Trajectory, est: Trajectory, args: argparse.Namespace, by_inde
     if args.delta is not None:
         delta = int(args.delta) if args.unit == "frames" else args.delta
         if args.unit == "frames" and delta != args.delta:
-            raise ValueError(f"--delta must be an integer number of frames, got {args.delta}")
+            raise InputError(f"--delta must be an integer number of frames, got {args.delta}")
         res = metrics.rpe(r, aligned, delta=delta, unit=args.unit, all_pairs=args.all_pairs)
         out["rpe"] = {**_floats(res.stats), "delta": delta, "unit": args.unit,
                       "pairs": int(res.pairs.shape[0])}
@@ -163,24 +175,54 @@ def _table(res: dict) -> str:
     return "\n".join(lines)
 
 
+def _check_arguments(args: argparse.Namespace) -> None:
+    """Numbers and output paths, before any file is read (raises `InputError`)."""
+    for name, lo in (("delta", 0.0), ("max_diff", 0.0), ("offset", None)):
+        value = getattr(args, name)
+        if value is None:
+            continue
+        option = "--" + name.replace("_", "-")
+        if not math.isfinite(value):
+            raise InputError(f"{option} must be a finite number, got {value}")
+        if lo is not None and (value <= lo if name == "delta" else value < lo):
+            raise InputError(f"{option} must be {'>' if name == 'delta' else '>='} {lo:g}, "
+                             f"got {value}")  # fmt: skip
+    if args.delta is not None and args.unit == "frames" and args.delta != int(args.delta):
+        raise InputError(f"--delta must be an integer number of frames, got {args.delta}")
+    inputs = (args.ref, args.est)
+    for option in ("json", "plot"):
+        path = getattr(args, option)
+        if path is not None:
+            files.check_output_file(path, what=f"--{option}", inputs=inputs,
+                                    overwrite=args.overwrite)  # fmt: skip
+    if args.json is not None and args.plot is not None and (
+        os.path.realpath(args.json) == os.path.realpath(args.plot)
+    ):
+        raise InputError(f"--json and --plot are the same file {args.json}")
+
+
 def run(args: argparse.Namespace) -> int:
-    """Run `msjax eval`; prints a table, returns 0, or 2 with a message on bad input."""
+    """Run `msjax eval`; prints a table and returns 0 (raises `InputError` on bad input)."""
+    _check_arguments(args)
     ref_fmt = args.ref_format or args.format or _infer_format(args.ref)
     est_fmt = args.est_format or args.format or _infer_format(args.est)
+    ref = read_trajectory(args.ref, ref_fmt)
+    est = read_trajectory(args.est, est_fmt)
     try:
-        ref = read_trajectory(args.ref, ref_fmt)
-        est = read_trajectory(args.est, est_fmt)
         res = evaluate(ref, est, args, by_index="kitti" in (ref_fmt, est_fmt))
-    except (OSError, ValueError) as exc:  # AssociationError and DataFormatError are ValueErrors
-        print(f"msjax eval: error: {exc}", file=sys.stderr)
-        return 2
+    except ValueError as exc:
+        if isinstance(exc, InputError):
+            raise
+        # The metrics' own checks (e.g. no RPE pair at this --delta) are about these inputs.
+        raise InputError(f"{args.est} against {args.ref}: {exc}") from exc
     aligned, ref_used, errors = res.pop("_aligned"), res.pop("_ref"), res.pop("_errors")
     print(_table(res))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2)
+        files.atomic_write(args.json, json.dumps(files.mark_json(res, "eval"), indent=2) + "\n")
     if args.plot:
         from msjax.eval import plots
 
-        plots.plot_evaluation(ref_used, aligned, errors, args.plot)
+        with files.atomic_path(args.plot) as tmp:
+            plots.plot_evaluation(ref_used, aligned, errors, tmp)
+            tmp.write_bytes(files.mark_png(tmp.read_bytes(), "eval"))
     return 0

@@ -1,8 +1,16 @@
 """`msjax train MODEL`: train one of the thesis's networks on synthetic grid sequences.
 
 Register with `add_parser(subparsers)`; `run_command(args)` returns the exit code (0; 1 when
-training stopped on a non-finite loss; 2 for bad input or a `faithful` model that does not fit
-in this machine's memory).
+training stopped on a non-finite loss) and raises `msjax.errors.InputError` for bad input or a
+`faithful` model that does not fit in this machine's memory (`msjax.cli.main`: one line, exit
+code 2). Arguments are checked by the shared argparse types of `msjax.cli`.
+
+Output folder (`msjax.files`): `--out` is msjax train's own folder (marker file); its own
+earlier output is replaced as a whole (emptied before training starts), a non-empty folder
+msjax train did not write is refused unless `--overwrite`, and `--resume` keeps what is there.
+Before resuming, every checkpoint in `--out` is verified (magic, header, payload checksum): a
+half-written or garbage checkpoint is refused with its name (exit 2) before any work, so a
+resumed run never starts from it. Checkpoints and `summary.json` are written atomically.
 
 MODEL is a key of `msjax.nets.registry.REGISTRY`: flow, deepvio, abstraction,
 autoencoder-alexnet, autoencoder-inception, fusenet, vonet, latentnet, convnet. Each runs its
@@ -31,11 +39,14 @@ import os
 import pathlib
 from typing import Any
 
+from msjax.errors import InputError
+
 _MAIN_METRIC = ("pose_error_t", "epe", "epe_visible", "loss", "ssim_loss", "pose")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register the `train` sub-command on an argparse `subparsers` object (`func=run_command`)."""
+    from msjax.cli import duration_float, finite_float, positive_int, seed_int
     from msjax.nets.registry import REGISTRY
 
     p = subparsers.add_parser(
@@ -55,22 +66,30 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--steps",
-        type=int,
+        type=positive_int,
         default=None,
         help="total optimiser steps over all stages (recipe's default)",
     )
     p.add_argument(
-        "--seed", type=int, default=0, help="seed of initialisation, batch order and dropout (0)"
+        "--seed",
+        type=seed_int,
+        default=0,
+        help="seed of initialisation, batch order and dropout (0)",
     )
-    p.add_argument("--data-seed", type=int, default=0, help="world seed of the sequences (0)")
+    p.add_argument("--data-seed", type=seed_int, default=0, help="world seed of the sequences (0)")
     p.add_argument(
         "--sequences",
         default=None,
         help="comma-separated synthetic grid sequences (recipe's default)",
     )
-    p.add_argument("--duration", type=float, default=None, help="seconds per sequence")
-    p.add_argument("--batch-size", type=int, default=None, help="pairs per step")
-    p.add_argument("--lr", type=float, default=None, help="initial learning rate")
+    p.add_argument("--duration", type=duration_float, default=None, help="seconds per sequence")
+    p.add_argument("--batch-size", type=positive_int, default=None, help="pairs per step")
+    p.add_argument(
+        "--lr",
+        type=finite_float(0.0, 10.0, above=True),
+        default=None,
+        help="initial learning rate, in (0, 10]",
+    )
     p.add_argument(
         "--out",
         default=None,
@@ -79,17 +98,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--resume", action="store_true", help="continue every stage from its checkpoint in --out"
     )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="use a non-empty --out folder msjax train did not write (replaced as a whole)",
+    )
     p.add_argument("--json", default=None, metavar="PATH", help="also write the summary here")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run_command)
     return p  # fmt: skip
-
-
-def _fail(message: str) -> int:
-    import sys
-
-    print(f"msjax train: {message}", file=sys.stderr)
-    return 2
 
 
 def _fmt(v: Any) -> str:
@@ -140,63 +157,75 @@ def _mem_available() -> int | None:
 
 def run_command(args: argparse.Namespace) -> int:
     """Run `msjax train` from parsed arguments; prints the summary; returns the exit code."""
+    from msjax import files
     from msjax.data import synthetic
-    from msjax.nets import registry
+    from msjax.nets import checkpoint, registry
 
     entry = registry.REGISTRY[args.model]
     recipe = entry.recipes[args.config]
-    if args.steps is not None and args.steps < 1:
-        return _fail(f"--steps must be >= 1, got {args.steps}")
     changes: dict[str, Any] = {}
     if args.sequences is not None:
         names = tuple(s.strip() for s in args.sequences.split(",") if s.strip())
         bad = [n for n in names if n not in synthetic.GRID]
         if bad or not names:
-            return _fail(f"unknown --sequences {bad or args.sequences!r}; valid names: "
-                         + ", ".join(synthetic.GRID))  # fmt: skip
+            raise InputError(f"unknown --sequences {bad or args.sequences!r}; valid names: "
+                             + ", ".join(synthetic.GRID))  # fmt: skip
         changes["sequences"] = names
     if args.duration is not None:
-        if args.duration <= 0:
-            return _fail(f"--duration must be > 0, got {args.duration}")
         changes["duration"] = float(args.duration)
     if args.batch_size is not None:
-        if args.batch_size < 1:
-            return _fail(f"--batch-size must be >= 1, got {args.batch_size}")
         changes["batch_size"] = int(args.batch_size)
     if args.lr is not None:
-        if not args.lr > 0:
-            return _fail(f"--lr must be > 0, got {args.lr}")
         changes["learning_rate"] = float(args.lr)
     recipe = recipe._replace(**changes)
     out = pathlib.Path(args.out if args.out is not None else os.path.join(
         "msjax-out", "train", args.model))  # fmt: skip
-    if args.json is not None and not pathlib.Path(args.json).resolve().parent.is_dir():
-        return _fail(f"folder of --json {args.json} does not exist")
+    keep = bool(args.resume)
+    # Resuming adopts a folder of checkpoints written before output folders had a marker.
+    adopt = args.overwrite or (keep and out.is_dir() and any(out.glob("*.eqx")))
+    files.check_output_dir(out, command="train", overwrite=adopt)
+    if args.json is not None:
+        files.check_output_file(args.json, what="--json", overwrite=args.overwrite)
+        if files.is_inside(args.json, out):
+            raise InputError(f"--json {args.json}: is inside --out {out}, which already "
+                             "holds summary.json")  # fmt: skip
     if args.resume and not out.is_dir():
         print(f"msjax train: nothing to resume in {out}; starting afresh")
+    elif args.resume:
+        for path in sorted(p for p in out.glob("*.eqx") if ".tmp-" not in p.name):
+            try:
+                checkpoint.read_header(path)
+            except ValueError as e:
+                raise InputError(f"--resume: {e}; delete it or train without --resume") from e
     if args.config == "faithful":
         need = registry.estimate_memory(args.model, "faithful", batch_size=recipe.batch_size)
         have = _mem_available()
         if have is not None and need["total"] > have:
             gib = {k: f"{v / 2**30:.1f} GiB" for k, v in need.items()}
-            return _fail(
+            raise InputError(
                 f"{args.model} faithful needs about {gib['total']} for one training step of "
                 f"batch {recipe.batch_size} (parameters, gradients and Adam moments "
                 f"{gib['optimizer']}, activations up to {gib['activations']}) but "
                 f"{have / 2**30:.1f} GiB are available; try a smaller --batch-size or a "
                 "machine with more memory"
             )
+    files.prepare_output_dir(out, command="train", overwrite=adopt, keep=keep)
     try:
         summary = registry.run(args.model, args.config, steps=args.steps, seed=args.seed,
                                out=out, resume=args.resume, progress=not args.quiet,
                                data_seed=args.data_seed, recipe=recipe)  # fmt: skip
-    except (ValueError, ModuleNotFoundError) as e:
-        return _fail(str(e))
-    text = json.dumps(summary, indent=2) + "\n"
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(text)
+    except ModuleNotFoundError as e:
+        raise InputError(f"{args.model}: needs a package that is not installed ({e})") from e
+    except ValueError as e:
+        # A checkpoint of another run (model, config, seed or batch size) in --out; anything
+        # else is an internal failure.
+        if str(e).startswith("checkpoint "):
+            raise InputError(f"--resume: {e}") from e
+        raise
+    text = json.dumps(files.mark_json(summary, "train"), indent=2) + "\n"
+    files.atomic_write(out / "summary.json", text)
     if args.json is not None:
-        pathlib.Path(args.json).write_text(text)
+        files.atomic_write(args.json, text)
     print(format_summary(summary))
     print(f"wrote {out / 'summary.json'} and {len(summary['stages'])} checkpoint(s) to {out}")
     if summary["status"] != "successful":

@@ -2,9 +2,16 @@
 
 `summary` keeps the JSON part (`{"sequence", "seed", "frames", "results"}`), `format_table`
 prints it as the table of `msjax run`, and `write_outputs` writes TUM trajectories, PNG plots
-and `summary.json`.
+and `summary.json` (each file atomically, `msjax.files`).
+
+A VO or EKF entry that the pipeline scored `"ok"` but that used no measurement at all (VO:
+no frame pair measured in any modality slot; EKF: no VO measurement accepted, so it is the
+INS alone) says so: its status becomes `NO_MEASUREMENTS` in the summary and the table
+(`entry_status`), and `any_measured` is False when no configuration has a VO or EKF estimate
+from a measurement (then `msjax run` exits with code 1).
 """
 
+import json
 from collections.abc import Mapping
 from typing import Any
 
@@ -14,10 +21,56 @@ from msjax.vio.pipeline import METHODS
 SUMMARY_KEYS = ("sequence", "seed", "frames", "results")
 """The JSON-able part of `run_sequence`'s result (the `msjax run` summary)."""
 
+NO_MEASUREMENTS = "no measurements"
+"""Status of a VO / EKF entry that used no VO measurement (it is not an estimate from VO)."""
+
+
+def _measured(method: str, entry: Mapping[str, Any]) -> int | None:
+    """VO measurements a VO entry made / an EKF entry accepted (None: no counts recorded)."""
+    counts = entry.get("counts") or {}
+    if method == "vo" and counts.get("slots") is not None:
+        return sum(int(slot["measured"]) for slot in counts["slots"])
+    if method == "ekf" and counts.get("used") is not None:
+        return sum(int(u) for u in counts["used"])
+    return None
+
+
+def entry_status(method: str, entry: Mapping[str, Any]) -> str:
+    """The reported status of one method's entry: the pipeline's, or `NO_MEASUREMENTS` for an
+    "ok" VO or EKF entry whose counts show that it used no measurement."""
+    status = entry["status"]
+    if status == "ok" and method in ("vo", "ekf") and _measured(method, entry) == 0:
+        return NO_MEASUREMENTS
+    return status
+
 
 def summary(result: Mapping[str, Any]) -> dict[str, Any]:
-    """`{"sequence", "seed", "frames", "results"}` of a `run_sequence` result (plain JSON)."""
-    return {k: result[k] for k in SUMMARY_KEYS}
+    """`{"sequence", "seed", "frames", "results"}` of a `run_sequence` result (plain JSON),
+    each entry's status as `entry_status` reports it."""
+    out = {k: result[k] for k in SUMMARY_KEYS}
+    out["results"] = {
+        config: {m: {**e, "status": entry_status(m, e)} for m, e in by_method.items()}
+        for config, by_method in result["results"].items()
+    }
+    return out
+
+
+def any_measured(result: Mapping[str, Any]) -> bool:
+    """Whether some configuration has a VO or EKF estimate ("ok") from measurements."""
+    return any(
+        entry_status(m, by_method[m]) == "ok"
+        for by_method in result["results"].values()
+        for m in ("vo", "ekf")
+        if m in by_method
+    )
+
+
+def summary_json(result: Mapping[str, Any]) -> str:
+    """The text of `summary.json`: `summary(result)` with the msjax marker
+    (`msjax.files.mark_json`), indented, strict JSON (no NaN)."""
+    from msjax import files
+
+    return json.dumps(files.mark_json(summary(result), "run"), indent=2, allow_nan=False) + "\n"
 
 
 def _cell(value: float | None, fmt: str) -> str:
@@ -50,7 +103,7 @@ def format_table(result: Mapping[str, Any]) -> str:
                 config, method, _cell(r["ate"] and r["ate"]["rmse"], ".4f"),
                 _cell(rpe.get("translation", {}).get("rmse"), ".5f"),
                 _cell(rpe.get("rotation_deg", {}).get("rmse"), ".4f"),
-                _cell(r.get("drift_percent"), ".2f"), used, r["status"],
+                _cell(r.get("drift_percent"), ".2f"), used, entry_status(method, r),
             ))  # fmt: skip
     widths = [max(len(h), *(len(row[i]) for row in rows)) if rows else len(h)
               for i, h in enumerate(head)]  # fmt: skip
@@ -65,10 +118,12 @@ def format_table(result: Mapping[str, Any]) -> str:
     return "\n".join([title, line(head), line(["-" * w for w in widths]), *map(line, rows)])
 
 
-def write_outputs(result: Mapping[str, Any], out_dir: str, *, json_path: str | None = None):
+def write_outputs(result: Mapping[str, Any], out_dir, *, json_path=None):
     """TUM trajectories, PNG plots and `summary.json` of a `run_sequence` result.
 
-    Writes into `out_dir` (created): `groundtruth.tum`, `ins.tum`, `<config>_vo.tum`,
+    Each file is written atomically (`msjax.files.atomic_path`); the folder as a whole is the
+    caller's (`msjax run` fills a `msjax.files.atomic_dir`). Writes into `out_dir` (created):
+    `groundtruth.tum`, `ins.tum`, `<config>_vo.tum`,
     `<config>_ekf.tum` (`msjax.data.tum`), `<config>_top_view.png` (all methods vs ground
     truth), `<config>_errors.png` (per-axis position error against time), `top_view.png`
     (the EKF of every configuration), `summary.json` (and a copy at `json_path`).
@@ -76,9 +131,9 @@ def write_outputs(result: Mapping[str, Any], out_dir: str, *, json_path: str | N
     Returns:
         The list of written paths.
     """
-    import json
     import os
 
+    from msjax import files
     from msjax.data import tum
     from msjax.eval import plots
 
@@ -88,7 +143,13 @@ def write_outputs(result: Mapping[str, Any], out_dir: str, *, json_path: str | N
 
     def tum_out(name: str, traj: Trajectory) -> None:
         path = os.path.join(out_dir, f"{name}.tum")
-        tum.write_tum(path, traj.to_numpy())
+        with files.atomic_path(path) as tmp:
+            tum.write_tum(tmp, traj.to_numpy())
+        written.append(path)
+
+    def plot_out(path: str, plot, *args, **kwargs) -> None:
+        with files.atomic_path(path) as tmp:
+            plot(*args, tmp, **kwargs)
         written.append(path)
 
     tum_out("groundtruth", gt)
@@ -102,21 +163,14 @@ def write_outputs(result: Mapping[str, Any], out_dir: str, *, json_path: str | N
         if "ekf" in trajs:
             ekfs[f"{config} ekf"] = trajs["ekf"]
         ests = {m: trajs[m] for m in METHODS if m in trajs}
-        path = os.path.join(out_dir, f"{config}_top_view.png")
-        plots.plot_top_view({"ground truth": gt, **ests}, path, reference="ground truth")
-        written.append(path)
-        path = os.path.join(out_dir, f"{config}_errors.png")
-        plots.plot_axis_errors(gt, ests, path)
-        written.append(path)
+        plot_out(os.path.join(out_dir, f"{config}_top_view.png"), plots.plot_top_view,
+                 {"ground truth": gt, **ests}, reference="ground truth")  # fmt: skip
+        plot_out(os.path.join(out_dir, f"{config}_errors.png"), plots.plot_axis_errors, gt, ests)
     if ekfs:
-        path = os.path.join(out_dir, "top_view.png")
-        plots.plot_top_view({"ground truth": gt, **ekfs}, path, reference="ground truth")
-        written.append(path)
-    text = json.dumps(summary(result), indent=2, allow_nan=False)
+        plot_out(os.path.join(out_dir, "top_view.png"), plots.plot_top_view,
+                 {"ground truth": gt, **ekfs}, reference="ground truth")  # fmt: skip
+    text = summary_json(result)
     for path in [os.path.join(out_dir, "summary.json")] + ([json_path] if json_path else []):
-        parent = os.path.dirname(os.path.abspath(path))
-        os.makedirs(parent, exist_ok=True)
-        with open(path, "w", encoding="utf-8") as f:
-            f.write(text + "\n")
+        files.atomic_write(path, text)
         written.append(path)
     return written

@@ -10,14 +10,20 @@ from evo.core import metrics as evo_metrics
 from evo.core import sync
 from evo.tools import file_interface
 
+from msjax import cli, files
+from msjax.errors import InputError
 from msjax.eval import command
 
 
 def _run(argv):
+    """Exit code of `msjax eval ARGV` through `msjax.cli.main` (one error convention)."""
+    return cli.main(["eval", *argv])
+
+
+def _parse(argv):
     parser = argparse.ArgumentParser(prog="msjax")
     command.add_parser(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["eval", *argv])
-    return args.func(args)
+    return parser.parse_args(["eval", *argv])
 
 
 def _evo_reference(gt_path, est_path, delta):
@@ -72,3 +78,27 @@ def test_eval_boundary_errors_exit_2(shared_data, tmp_path, capsys):
     bad.write_text("1.0 2.0 3.0\n")
     assert _run([gt, str(bad)]) == 2
     assert "bad.txt" in capsys.readouterr().err
+
+
+def test_eval_outputs_never_overwrite_inputs_or_foreign_files(shared_data, tmp_path, capsys):
+    d = shared_data / "evo_fixtures"
+    gt, est = str(d / "freiburg1_xyz-groundtruth.txt"), str(d / "freiburg1_xyz-rgbdslam.txt")
+    # An input is never an output, even with --overwrite; checked before reading anything.
+    for option in ("--json", "--plot"):
+        with pytest.raises(InputError, match="is the input"):
+            command.run(_parse([gt, est, option, est, "--overwrite"]))
+    with pytest.raises(InputError, match="same file"):
+        command.run(_parse([gt, est, "--json", str(tmp_path / "a"), "--plot", str(tmp_path / "a")]))
+    foreign = tmp_path / "res.json"
+    foreign.write_text('{"mine": 1}')
+    assert _run([gt, est, "--json", str(foreign)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "msjax did not write it; pass --overwrite" in err
+    assert foreign.read_text() == '{"mine": 1}'
+    png = tmp_path / "res.png"
+    assert _run([gt, est, "--json", str(foreign), "--plot", str(png), "--overwrite"]) == 0
+    assert files.is_own_file(foreign) and files.is_own_file(png)
+    # Its own earlier outputs are replaced without a flag.
+    assert _run([gt, est, "--json", str(foreign), "--plot", str(png)]) == 0
+    assert json.loads(foreign.read_text())["msjax"]["command"] == "eval"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["res.json", "res.png"]

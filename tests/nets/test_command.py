@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from msjax import cli
+from msjax import cli, files
 from msjax.nets import checkpoint, command, registry
 from tests.nets import test_train as tt
 
@@ -88,20 +88,40 @@ def _opt(model, stage):
     return registry.optimizer_for(TINY_RECIPE, 10).init(params)
 
 
+def _exit(argv, capsys):
+    """(exit code, stderr) of `cli.main(argv)`: argparse errors exit through SystemExit(2)."""
+    try:
+        code = cli.main(argv)
+    except SystemExit as e:
+        code = e.code
+    return code, capsys.readouterr().err
+
+
 def test_bad_arguments(tiny_registry, tmp_path, capsys):
-    with pytest.raises(SystemExit):
-        cli.main(["train", "nonsense"])
-    assert "invalid choice" in capsys.readouterr().err
+    code, err = _exit(["train", "nonsense"], capsys)
+    assert code == 2 and "invalid choice" in err
     cases = {
-        ("--steps", "0"): "--steps must be >= 1",
+        ("--steps", "0"): "argument --steps: must be >= 1",
         ("--sequences", "traj9-x"): "unknown --sequences",
-        ("--duration", "-1"): "--duration must be > 0",
-        ("--batch-size", "0"): "--batch-size must be >= 1",
-        ("--json", str(tmp_path / "no" / "s.json")): "folder of --json",
+        ("--duration", "-1"): "argument --duration: must be > 0",
+        ("--batch-size", "0"): "argument --batch-size: must be >= 1",
+        ("--lr", "nan"): "argument --lr: must be a finite number",
+        ("--json", str(tmp_path)): "--json " + str(tmp_path) + ": is a folder",
     }
     for extra, message in cases.items():
-        assert cli.main(["train", "tiny", "--out", str(tmp_path), *extra]) == 2, extra
-        assert message in capsys.readouterr().err, extra
+        code, err = _exit(["train", "tiny", "--out", str(tmp_path), *extra], capsys)
+        assert code == 2 and err.count("\n") == 1 and message in err, (extra, err)
+    assert not any(tmp_path.iterdir())  # refused before writing anything
+
+
+def test_resume_refuses_a_garbage_checkpoint(tiny_registry, tmp_path, capsys):
+    out = tmp_path / "out"
+    files.prepare_output_dir(out, command="train")
+    (out / "all.eqx").write_bytes(checkpoint.MAGIC + b"\x05\x00")  # a half-written file
+    code, err = _exit(["train", "tiny", "--out", str(out), "--resume", "--quiet"], capsys)
+    assert code == 2 and err.count("\n") == 1
+    assert "all.eqx" in err and "truncated" in err and "without --resume" in err
+    assert sorted(p.name for p in out.iterdir()) == [files.MARKER, "all.eqx"]  # untouched
 
 
 def test_faithful_refused_when_memory_is_short(monkeypatch, tmp_path, capsys):
