@@ -23,7 +23,8 @@ for relative-pose measurements (stochastic cloning, Roumeliotis & Burdick 2002).
   step (e.g. two VO modalities measuring the same interval), applied one after the other.
 
 Bad input (DESIGN.md §15): an IMU sample with a non-finite value, or a step with `dt <= 0` or
-non-finite, or a step whose result is not finite, leaves the filter unchanged (status bit 1).
+non-finite, or a step whose result is not finite, leaves the filter unchanged (status bit 1);
+with `run(..., imu_limits=...)` so does a sample beyond the platform's limits (an IMU spike).
 A measurement that is non-finite, whose covariance is not symmetric positive definite, whose
 innovation covariance fails its Cholesky factorisation or whose update is not finite leaves the
 filter unchanged (status bit 4); one whose NIS exceeds the gate likewise (status bit 2). So the
@@ -470,22 +471,34 @@ def process_noise(params: NoiseParams, dt: Float[ArrayLike, ""], dtype) -> Float
     return jnp.diag(diag)
 
 
+def _within(gyro: Array, accel: Array, limits: tuple[Any, Any] | None) -> Array:
+    """Whether `|w| <= limits[1]` and `|a| <= limits[0]` (squared norms: no sqrt, NaN-safe)."""
+    if limits is None:
+        return jnp.asarray(True)
+    a_max, w_max = limits
+    return (jnp.sum(accel * accel, axis=-1) <= jnp.square(a_max)) & (
+        jnp.sum(gyro * gyro, axis=-1) <= jnp.square(w_max)
+    )
+
+
 def _predict(
     fs: FilterState, gyro: Array, accel: Array, dt: Array, params: NoiseParams,
-    later: Array | None = None,
+    later: Array | None = None, limits: tuple[Any, Any] | None = None,
 ):
     """`predict` and whether it was applied.
 
     `later` (2, 6): the [gyro, accel] samples interpolated at mid-step and step end; when given
     the nominal state is integrated by RK4 (`ins`'s scheme) instead of Euler, while the
     covariance still uses the Euler-step Jacobian at the step's start (its error is second order
-    in the already small error state).
+    in the already small error state). `limits`: `(accel_max, gyro_max)`, see `run`.
     """
     dtype = fs.covariance.dtype
     gyro, accel, dt = (jnp.asarray(a, dtype) for a in (gyro, accel, dt))
     ok = jnp.all(jnp.isfinite(gyro)) & jnp.all(jnp.isfinite(accel)) & jnp.isfinite(dt) & (dt > 0)
+    ok = ok & _within(gyro, accel, limits)
     if later is not None:
-        ok = ok & jnp.all(jnp.isfinite(later))
+        within = _within(later[:, :3], later[:, 3:], limits)
+        ok = ok & jnp.all(jnp.isfinite(later)) & jnp.all(within)
     # Sanitised inputs keep the unused branch finite (so gradients through `where` stay finite).
     gyro = jnp.where(ok, gyro, 0.0)
     accel = jnp.where(ok, accel, 0.0)
@@ -619,6 +632,7 @@ def update(
 def run(
     params: NoiseParams, inputs: RunInputs, initial: FilterState, *, model: Model,
     gate: float | Float[ArrayLike, ""] | None = None, method: str = "euler",
+    imu_limits: tuple[float, float] | None = None, hold_skipped: bool = False,
 ) -> RunOutputs:
     """The ESKF over n IMU samples as one `lax.scan` (DESIGN.md §5).
 
@@ -638,6 +652,14 @@ def run(
             RK4 on IMU samples interpolated at mid-step and step end by `ins`'s 4-point
             Lagrange stencil; a non-finite sample then also skips the steps whose stencil
             touches it.
+        imu_limits: `(accel_max (m/s²), gyro_max (rad/s))` or None: a sample with
+            `|a_m| > accel_max` or `|w_m| > gyro_max` (an IMU spike, beyond what the platform
+            can do) is skipped and counted like a non-finite one (status `IMU_SKIPPED`).
+        hold_skipped: (static) a skipped sample (non-finite or beyond `imu_limits`) is replaced
+            by the last usable one (zero-order hold; before the first, the first usable one)
+            and the step is propagated, still flagged `IMU_SKIPPED`; without it the step is
+            not propagated, so the estimate falls `dt` behind its timestamps (a lag of `v dt`
+            per skipped sample). Euler only: with `"rk4"` a bad sample in the stencil skips.
 
     Returns:
         `RunOutputs`. Pure, jit-able, `vmap`-able over params / inputs / initial, and
@@ -669,9 +691,28 @@ def run(
     else:
         later = jnp.zeros((n, 0), dtype)
 
-    def body(fs: FilterState, step):
+    def usable(gyro, accel):
+        finite = jnp.all(jnp.isfinite(gyro), -1) & jnp.all(jnp.isfinite(accel), -1)
+        return finite & _within(gyro, accel, imu_limits)
+
+    if hold_skipped:
+        good = usable(inputs.gyro, inputs.accel)
+        samples = jnp.concatenate([inputs.gyro, inputs.accel], axis=-1).astype(dtype)
+        held0 = jnp.where(jnp.any(good), samples[jnp.argmax(good)], jnp.nan)
+    else:
+        held0 = jnp.zeros((0,), dtype)
+
+    def body(carry, step):
+        fs, held = carry
         dt, gyro, accel, z, z_cov, has, do_clone, nxt = step
-        fs, imu_ok = _predict(fs, gyro, accel, dt, params, nxt if method == "rk4" else None)
+        sample_ok = jnp.asarray(True)
+        if hold_skipped:
+            sample_ok = usable(gyro, accel)
+            held = jnp.where(sample_ok, jnp.concatenate([gyro, accel]).astype(dtype), held)
+            gyro, accel = held[:3], held[3:]
+        fs, imu_ok = _predict(fs, gyro, accel, dt, params, nxt if method == "rk4" else None,
+                              imu_limits)
+        imu_ok = imu_ok & sample_ok
         has = jnp.asarray(has, bool)
 
         def skip(fs):
@@ -703,8 +744,8 @@ def run(
         p = fs.covariance
         out = (fs.nominal, jnp.diagonal(p), p[pose_index][:, pose_index], info.nis,
                info.accepted, info.innovation, status)
-        return fs, out
+        return (fs, held), out
 
-    final, outs = lax.scan(body, initial, (*inputs, later), length=n)
+    (final, _), outs = lax.scan(body, (initial, held0), (*inputs, later), length=n)
     states, diag, pose_cov, nis, accepted, innovations, status = outs
     return RunOutputs(states, diag, pose_cov, nis, accepted, innovations, status, final)
