@@ -28,11 +28,19 @@ chunking or the device count. Multi-host: call `jax.distributed.initialize()` in
 before `study` (e.g. one process per host under SLURM or with
 `coordinator_address=..., num_processes=..., process_id=...`); `jax.devices()` then lists the
 devices of all hosts and the same code shards over all of them.
+
+Faults (`study(..., faults=FaultOptions(...))`, `msjax montecarlo --faults`; `msjax.faults`):
+the runs are split evenly over the fault classes (contiguous run indices, so run r is the same
+run whatever the class count's chunking), each class's runs drawing their faults from their own
+key inside the one jitted chunk function that all classes share (the class is a traced
+`FaultParams`). The filter runs with the chi-square gate and the IMU limits of the options.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import json
 import math
 import pathlib
@@ -45,7 +53,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from msjax import faults as fault_injection
 from msjax.data import synthetic, trajectories
+from msjax.errors import InputError
 from msjax.eval import metrics
 from msjax.filters import eskf, imu, measurements, state
 from msjax.geometry import quaternion, so3
@@ -417,7 +427,8 @@ def study(
     chunk_size: int = 256,
     progress: bool = True,
     devices: list | None = None,
-) -> StudyResult:
+    faults: fault_injection.FaultOptions | None = None,
+) -> StudyResult | fault_injection.FaultStudyResult:
     """Drift statistics and pose ANEES of `num_runs` ESKF runs, vmapped and sharded by chunk.
 
     Args:
@@ -428,9 +439,14 @@ def study(
         chunk_size: runs per jitted call (rounded up to a multiple of the device count).
         progress: tqdm bar over the chunks.
         devices: devices to shard over; default `jax.devices()` (module docstring).
+        faults: None, or a `msjax.faults.FaultOptions`: the runs are split over its classes
+            and a `FaultStudyResult` is returned (module docstring; relative mode only).
 
     Returns:
-        `StudyResult`.
+        `StudyResult`, or `FaultStudyResult` with `faults`.
+
+    Raises:
+        ValueError: as `simulate_runs`; `InputError` for fault options that do not fit.
 
     Bar-Shalom et al. 2001 §5.4 (ANEES and its chi-square band).
     """
@@ -448,28 +464,12 @@ def study(
     ndev = len(devs)
     chunk = min(chunk_size, num_runs)
     chunk = -(-chunk // ndev) * ndev
+    if faults is not None:
+        return _fault_study(key, config, scen, params, faults, num_runs=num_runs,
+                            chunk_size=chunk_size, progress=progress, devs=devs)  # fmt: skip
     fn = _chunk_fn(mode, model, model.dim)
     index_example = jnp.arange(chunk, dtype=jnp.int32)
-    if ndev > 1:
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-        mesh = Mesh(np.array(devs), ("runs",))
-        runs_sharding = NamedSharding(mesh, PartitionSpec("runs"))
-        replicated = NamedSharding(mesh, PartitionSpec())
-        jitted = jax.jit(
-            fn,
-            in_shardings=(replicated, runs_sharding, replicated, replicated),
-            out_shardings=runs_sharding,
-        )
-
-        def place(indices):
-            return jax.device_put(indices, runs_sharding)
-    else:
-        jitted = jax.jit(fn)
-
-        def place(indices):
-            return indices
-
+    jitted, place = _sharded(fn, devs, 2)
     start = time.perf_counter()
     compiled = jitted.lower(key, place(index_example), scen, params).compile()
     compile_seconds = time.perf_counter() - start
@@ -493,6 +493,116 @@ def study(
         bar.close()
     res = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return _statistics(config, scen, res, elapsed / num_runs, compile_seconds, num_runs)
+
+
+def _sharded(fn, devs: list, num_shared: int):
+    """`(jitted, place)`: `fn(key, indices, *shared)` jitted, its run axis sharded over `devs`."""
+    if len(devs) == 1:
+        return jax.jit(fn), lambda indices: indices
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.array(devs), ("runs",))
+    runs_sharding = NamedSharding(mesh, PartitionSpec("runs"))
+    replicated = NamedSharding(mesh, PartitionSpec())
+    jitted = jax.jit(
+        fn,
+        in_shardings=(replicated, runs_sharding, *[replicated] * num_shared),
+        out_shardings=runs_sharding,
+    )
+    return jitted, lambda indices: jax.device_put(indices, runs_sharding)
+
+
+@functools.cache
+def _fault_chunk_fn():
+    """(key, run indices, fault class, scenario, params, guards) -> per-run fault summaries.
+
+    One function object (cached), so every study and class reuses its compilation.
+    """
+    model = measurements.RelativePose()
+
+    def one(key, index, fault, scen, params, guards):
+        inputs, initial, draw, delivered = fault_injection.simulate_run(
+            jax.random.fold_in(key, index), fault, kinematics=scen.kinematics,
+            vo_index=scen.vo_index, noise=scen.noise, vo_sigma=scen.vo_sigma,
+            initial_sigma=scen.initial_sigma,
+        )  # fmt: skip
+        out = eskf.run(params, inputs, initial, model=model, gate=guards[0],
+                       imu_limits=(guards[1], guards[2]), hold_skipped=True)  # fmt: skip
+        kin = scen.kinematics
+        e, _ = pose_errors(out.states, kin.positions[1:], kin.quaternions[1:])
+        return fault_injection.summarize_run(out, e, draw, delivered, inputs, scen.vo_index - 1)
+
+    return jax.vmap(one, in_axes=(None, 0, None, None, None, None))
+
+
+def _fault_study(key, config, scen, params, options, *, num_runs, chunk_size, progress, devs):
+    """`study` with faults: the runs split evenly over `options.classes` (module docstring)."""
+    if not isinstance(options, fault_injection.FaultOptions):
+        raise InputError(f"faults must be a FaultOptions, got {type(options).__name__}")
+    if config.mode != "relative":
+        raise InputError(f"faults need mode 'relative' (cloning), got {config.mode!r}")
+    if config.stride < 2:
+        raise InputError("faults need imu_rate / vo_rate >= 2 (a duplicate takes the next step)")
+    classes = options.classes
+    if num_runs < len(classes):
+        raise InputError(f"faults: {num_runs} runs for {len(classes)} fault classes")
+    if "blackout" in classes or "all" in classes:
+        if options.blackout_seconds >= config.seconds:
+            raise InputError(f"faults: blackout_seconds {options.blackout_seconds:g} must be "
+                             f"shorter than the run ({config.seconds:g} s)")  # fmt: skip
+    per = [num_runs // len(classes) + (c < num_runs % len(classes)) for c in range(len(classes))]
+    first = np.concatenate([[0], np.cumsum(per)[:-1]])
+    ndev = len(devs)
+    pieces = -(-max(per) // chunk_size)
+    chunk = -(-max(per) // pieces)
+    chunk = -(-chunk // ndev) * ndev
+    dtype = scen.kinematics.positions.dtype
+    table = options.table(dtype)
+    guards = jnp.asarray([options.gate(), options.accel_limit, options.gyro_limit], dtype)
+    jitted, place = _sharded(_fault_chunk_fn(), devs, 4)
+
+    def row(c):
+        return jax.tree_util.tree_map(lambda a: a[c], table)
+
+    index_example = jnp.arange(chunk, dtype=jnp.int32)
+    start = time.perf_counter()
+    compiled = jitted.lower(key, place(index_example), row(0), scen, params, guards).compile()
+    compile_seconds = time.perf_counter() - start
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=num_runs, desc="montecarlo faults", unit="run")
+    parts: list[dict] = []
+    wall: dict[str, float] = {}
+    for c, name in enumerate(classes):
+        start = time.perf_counter()
+        for s in range(0, per[c], chunk):
+            indices = jnp.arange(first[c] + s, first[c] + s + chunk, dtype=jnp.int32)
+            out = jax.device_get(compiled(key, place(indices), row(c), scen, params, guards))
+            keep = min(chunk, per[c] - s)
+            parts.append({k: np.asarray(v)[:keep] for k, v in out.items()})
+            if bar is not None:
+                bar.update(keep)
+        wall[name] = time.perf_counter() - start
+    if bar is not None:
+        bar.close()
+    res = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    class_of_run = np.repeat(np.arange(len(classes)), per)
+    cfg = {
+        "runs": num_runs, "mode": config.mode, "sequence": config.sequence,
+        "seconds": config.seconds, "imu_rate": config.imu_rate, "vo_rate": config.vo_rate,
+        "faults": dataclasses.asdict(options) | {"classes": list(classes)},
+        "divergence": f"|position error| > {fault_injection.DIVERGENCE_SIGMAS:g} sigma "
+                      "on an axis at any step, or a non-finite state",
+    }  # fmt: skip
+    return fault_injection.FaultStudyResult(
+        config=cfg,
+        reports=fault_injection.class_reports(res, class_of_run, classes),
+        wall_seconds=wall,
+        total_seconds=float(sum(wall.values())),
+        compile_seconds=float(compile_seconds),
+    )
 
 
 def _statistics(config, scen, res, seconds_per_run, compile_seconds, num_runs) -> StudyResult:
@@ -583,8 +693,45 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="write the statistics as JSON to this path")
     p.add_argument("--plot", default=None, help="write PNGs to this stem or folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_fault_arguments(p)
     p.set_defaults(func=run_command)
     return p
+
+
+def _add_fault_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--faults", action="store_true",
+                   help="fault-injection study: runs split over the fault classes, one table row "
+                   "each (relative mode)")  # fmt: skip
+    names = ",".join(fault_injection.CLASSES)
+    p.add_argument("--fault-classes", default=names,
+                   help=f"comma-separated fault classes (all: {names})")  # fmt: skip
+
+
+def _faults_command(args: argparse.Namespace) -> int:
+    """`msjax montecarlo --faults`: the fault study's table, and its JSON with `--json`."""
+    if args.plot is not None:
+        raise InputError("msjax montecarlo: --plot is not available with --faults")
+    classes = tuple(c.strip() for c in str(args.fault_classes).split(",") if c.strip())
+    options = fault_injection.FaultOptions(classes=classes)
+    try:
+        result = study(jax.random.key(args.seed), num_runs=args.runs, sequence=args.sequence,
+                       seconds=args.seconds, imu_rate=args.rate, vo_rate=args.vo_rate,
+                       mode=args.mode, chunk_size=args.chunk, progress=not args.quiet,
+                       faults=options)  # fmt: skip
+    except InputError:
+        raise
+    except ValueError as err:
+        raise InputError(f"msjax montecarlo: {err}") from None
+    assert isinstance(result, fault_injection.FaultStudyResult)
+    print(f"{args.runs} runs over {len(classes)} fault classes, {args.sequence}, "
+          f"{args.seconds:g} s at {args.rate:g} Hz IMU / {args.vo_rate:g} Hz VO")  # fmt: skip
+    print(result.table())
+    print(f"  {result.total_seconds:.1f} s for the runs, compile {result.compile_seconds:.1f} s; "
+          f"divergence: {result.config['divergence']}")  # fmt: skip
+    if args.json is not None:
+        pathlib.Path(args.json).write_text(json.dumps(result.to_json(), indent=2))
+        print(f"  wrote {args.json}")
+    return 0
 
 
 def run_command(args: argparse.Namespace) -> int:
@@ -610,6 +757,8 @@ def run_command(args: argparse.Namespace) -> int:
     if plot is not None and not (plot.is_dir() or str(args.plot).endswith(("/", "\\"))
                                  or plot.parent.is_dir()):  # fmt: skip
         raise SystemExit(f"msjax montecarlo: folder of --plot {args.plot} does not exist")
+    if getattr(args, "faults", False):
+        return _faults_command(args)
     try:
         result = study(
             jax.random.key(args.seed),
