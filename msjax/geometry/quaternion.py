@@ -5,10 +5,14 @@
 between a rotation vector `theta * u` (radians) and the unit quaternion
 `[cos(theta / 2), sin(theta / 2) u]`. Every function broadcasts over leading axes and is safe, in
 value and gradient, at zero rotation.
+
+Bad input is never hidden: a zero or non-finite quaternion is no rotation, and `normalize`,
+`log`, `from_matrix` (of a non-finite matrix), `integrate` and `slerp` return NaN for it, so a
+caller's finiteness or status check sees it (`normalize_checked` also returns the mask).
 """
 
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 from msjax.geometry._utils import as_float, check_last_dims, cross, small_angle_threshold
 
@@ -39,13 +43,38 @@ def conjugate(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 4"]:
 
 
 def normalize(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 4"]:
-    """`q / |q|`; a zero quaternion maps to the identity `[1, 0, 0, 0]` instead of NaN."""
+    """`q / |q|`; a zero or non-finite `q` gives NaN in all four components.
+
+    A zero or NaN quaternion is no rotation, so it is not replaced by one (the identity): the
+    NaN propagates into whatever uses it, where a finiteness or status check sees it. Callers
+    with padded slots mask them first (`jnp.where(mask[..., None], q, identity)`) or use
+    `normalize_checked`. `q` is scaled by its largest component before squaring, so any finite
+    nonzero `q` (1e-300 or 1e300 alike) normalises; gradients are finite at every such `q`
+    (double-`where`: the invalid branch never divides by zero) and zero at invalid ones.
+    """
+    return normalize_checked(q)[0]
+
+
+def normalize_checked(
+    q: Float[ArrayLike, "*b 4"],
+) -> tuple[Float[Array, "*b 4"], Bool[Array, "*b"]]:
+    """`(q / |q|, ok)`: `ok` is False (and the quaternion NaN) where `q` is zero or non-finite."""
     q = as_float(q)
     check_last_dims("q", q, (4,))
-    n2 = jnp.sum(q * q, axis=-1, keepdims=True)
-    ok = n2 > jnp.finfo(q.dtype).tiny
-    identity = jnp.zeros_like(q).at[..., 0].set(1.0)
-    return jnp.where(ok, q / jnp.sqrt(jnp.where(ok, n2, 1.0)), identity)
+    big = jnp.max(jnp.abs(q), axis=-1, keepdims=True)
+    ok = jnp.isfinite(big) & (big > 0)
+    scaled = q / jnp.where(ok, big, 1.0)
+    n = jnp.sqrt(jnp.where(ok, jnp.sum(scaled * scaled, axis=-1, keepdims=True), 1.0))
+    unit = scaled / n
+    return jnp.where(ok, unit, jnp.nan), ok[..., 0]
+
+
+def is_unit(q: Float[ArrayLike, "*b 4"], tol: float = 1e-6) -> Bool[Array, "*b"]:
+    """Whether `q` is finite with `| |q| - 1 | <= tol` (a unit quaternion up to drift `tol`)."""
+    q = as_float(q)
+    check_last_dims("q", q, (4,))
+    n = jnp.sqrt(jnp.sum(q * q, axis=-1))
+    return jnp.isfinite(n) & (jnp.abs(n - 1.0) <= tol)
 
 
 def to_matrix(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 3 3"]:
@@ -132,7 +161,8 @@ def log(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 3"]:
     """Rotation vector `Log(q)` with angle in [0, pi] (Solà 2017 eq. 105).
 
     `q` and `-q` give the same result (the sign is canonicalised to `w >= 0` first), and the
-    angle comes from `atan2`, so it is accurate at zero and at pi.
+    angle comes from `atan2`, so it is accurate at zero and at pi. A zero (or non-finite)
+    quaternion gives NaN, not the zero rotation.
     """
     q = as_float(q)
     check_last_dims("q", q, (4,))
@@ -146,6 +176,8 @@ def log(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 3"]:
     # 2 atan(n / w) / n for small n (then w ~ 1 for a unit quaternion).
     taylor = 2.0 / safe_w * (1.0 - r2 / 3.0 + r2 * r2 / 5.0)
     factor = jnp.where(small, taylor, 2.0 * jnp.arctan2(n, w) / n)
+    # Zero vector part and w = 0: the zero quaternion (w >= 0 after the sign flip), no rotation.
+    factor = jnp.where(small & ~(w > 0), jnp.nan, factor)
     return factor[..., None] * v
 
 

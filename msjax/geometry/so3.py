@@ -10,7 +10,7 @@ and exact at zero rotation.
 """
 
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 from msjax.geometry import quaternion
 from msjax.geometry._utils import as_float, check_last_dims, small_angle_threshold
@@ -85,11 +85,31 @@ def exp(w: Float[ArrayLike, "*b 3"]) -> Float[Array, "*b 3 3"]:
     return _combine(cos_t, a, b, w)
 
 
+def is_rotation(r: Float[ArrayLike, "*b 3 3"], tol: float = 1e-6) -> Bool[Array, "*b"]:
+    """Whether `r` is a finite rotation matrix: `max |RᵀR - I| <= tol` and `det R > 0`.
+
+    `tol` bounds the drift accepted (1e-6: float64 products of thousands of rotations, or a
+    float32 matrix; a calibration file printed to 7 digits needs ~1e-4). Use it where a matrix
+    enters from outside (files, arguments), or to give a status inside jit: `log` and
+    `quaternion.from_matrix` assume a rotation and do not check.
+    """
+    r = as_float(r)
+    check_last_dims("r", r, (3, 3))
+    gram = jnp.einsum("...ji,...jk->...ik", r, r)
+    gram = gram - jnp.broadcast_to(jnp.eye(3, dtype=r.dtype), gram.shape)
+    err = jnp.max(jnp.abs(gram), axis=(-2, -1))
+    det = jnp.linalg.det(r)
+    finite = jnp.all(jnp.isfinite(r), axis=(-2, -1))
+    return finite & (err <= tol) & (det > 0)
+
+
 def log(r: Float[ArrayLike, "*b 3 3"]) -> Float[Array, "*b 3"]:
     """Rotation vector `Log(R)` with angle in [0, pi].
 
     Goes through Shepperd's quaternion and an `atan2`, which stays accurate near pi where the
-    textbook `arccos((tr R - 1) / 2)` loses half its digits.
+    textbook `arccos((tr R - 1) / 2)` loses half its digits. A non-finite `r` gives NaN. `r` is
+    assumed to be a rotation: for another matrix (`diag(2, 1, 1)`, `2 I`) the result is the log
+    of Shepperd's (renormalised) quaternion, meaningless but finite; check `is_rotation` first.
     """
     r = as_float(r)
     check_last_dims("r", r, (3, 3))

@@ -112,11 +112,41 @@ def test_slerp(rng):
     _same_up_to_sign(ref, Slerp([0, 1], rots)(ts).as_quat(scalar_first=True), 1e-12)
 
 
-def test_normalize_zero_is_identity():
-    q = quat.normalize(jnp.zeros((2, 4)))
-    np.testing.assert_array_equal(np.asarray(q), [[1, 0, 0, 0], [1, 0, 0, 0]])
-    g = jax.grad(lambda x: jnp.sum(quat.normalize(x)))(jnp.zeros(4))
-    assert np.all(np.isfinite(g))
+def test_normalize_zero_or_nonfinite_is_nan_not_identity():
+    # A zero or NaN quaternion is no rotation: it must show, not become the identity.
+    bad = jnp.array([[0.0, 0.0, 0.0, 0.0], [np.nan, 0.0, 0.0, 1.0], [np.inf, 0.0, 0.0, 0.0]])
+    assert np.all(np.isnan(np.asarray(quat.normalize(bad))))
+    q, ok = quat.normalize_checked(jnp.concatenate([bad, jnp.array([[0.0, 0.0, 0.0, 2.0]])]))
+    np.testing.assert_array_equal(np.asarray(ok), [False, False, False, True])
+    np.testing.assert_array_equal(np.asarray(q[3]), [0, 0, 0, 1])
+    # The gradient is zero (not NaN) at an invalid input, finite and exact at valid ones.
+    g0 = jax.grad(lambda x: jnp.sum(quat.normalize(x)))(jnp.zeros(4))
+    np.testing.assert_array_equal(np.asarray(g0), np.zeros(4))
+    x = jnp.array([1.0, 2.0, 3.0, 4.0])
+    g = jax.jacfwd(quat.normalize)(x)
+    n = np.linalg.norm(x)
+    ref = (np.eye(4) - np.outer(x, x) / n**2) / n  # d(q/|q|)/dq
+    np.testing.assert_allclose(np.asarray(g), ref, atol=1e-14)
+
+
+def test_normalize_extreme_magnitudes():
+    # Scaling by the largest component first: no overflow at 1e300, no underflow at 1e-150.
+    for s in (1e300, 1e-150):
+        q = quat.normalize(jnp.array([s, s, 0.0, 0.0]))
+        np.testing.assert_allclose(np.asarray(q), [2**-0.5, 2**-0.5, 0, 0], atol=1e-15)
+
+
+def test_log_of_zero_quaternion_is_nan():
+    assert np.all(np.isnan(np.asarray(quat.log(jnp.zeros(4)))))
+    assert np.all(np.isnan(np.asarray(quat.log(jnp.full(4, np.nan)))))
+    np.testing.assert_array_equal(np.asarray(quat.log(jnp.array([1.0, 0, 0, 0]))), np.zeros(3))
+
+
+def test_is_unit_tolerates_drift_only():
+    q = jnp.array([[1.0, 0, 0, 0], [1.0 + 1e-7, 0, 0, 0], [1.1, 0, 0, 0], [0.0, 0, 0, 0],
+                   [np.nan, 0, 0, 0]])
+    np.testing.assert_array_equal(np.asarray(quat.is_unit(q, 1e-6)),
+                                  [True, True, False, False, False])
 
 
 @pytest.mark.parametrize("angle", [0.0, 1e-7, np.pi - 1e-3])

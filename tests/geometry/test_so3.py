@@ -171,3 +171,23 @@ def test_float32(rng):
     np.testing.assert_allclose(np.asarray(r), ref, atol=2e-6)
     far = np.linalg.norm(w, axis=-1) < np.pi - 1e-2
     np.testing.assert_allclose(np.asarray(so3.log(r))[far], w[far], atol=1e-5)
+
+
+def test_log_of_nonfinite_matrix_is_nan_not_zero():
+    for bad in (jnp.full((3, 3), np.nan), jnp.eye(3).at[0, 1].set(np.inf)):
+        assert np.all(np.isnan(np.asarray(so3.log(bad))))
+
+
+def test_is_rotation_detects_non_rotations(rng):
+    good = so3.exp(jnp.asarray(rng.normal(size=(4, 3))))
+    np.testing.assert_array_equal(np.asarray(so3.is_rotation(good)), [True] * 4)
+    bad = jnp.stack([
+        jnp.diag(jnp.array([2.0, 1.0, 1.0])),  # not orthogonal
+        2.0 * jnp.eye(3),
+        -jnp.eye(3),  # orthogonal, det -1: a reflection
+        jnp.zeros((3, 3)),
+        jnp.full((3, 3), np.nan),
+        jnp.eye(3) + 1e-4,  # drift beyond the default 1e-6
+    ])
+    np.testing.assert_array_equal(np.asarray(so3.is_rotation(bad)), [False] * 6)
+    assert bool(so3.is_rotation(jnp.eye(3) + 1e-4, 1e-3))  # a looser, stated tolerance
