@@ -28,6 +28,7 @@ Gradients of the solution w.r.t. points, observations, pose0 and the camera flow
 """
 
 import functools
+import math
 import warnings
 from typing import NamedTuple
 
@@ -39,7 +40,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from msjax.ba import covariance as cov_lib
 from msjax.ba import robust as robust_lib
-from msjax.geometry import se3
+from msjax.geometry import se3, so3
 from msjax.geometry.camera import PinholeCamera
 
 _MIN_DEPTH = 1e-6
@@ -48,6 +49,9 @@ _PRIOR = 1e-6
 """Weight of the Tikhonov residual `_PRIOR · δ` (whitened units; see the module note)."""
 MIN_POINTS = 3
 """Fewest valid correspondences `solve` accepts (6 unknowns, 2 or 3 residuals per point)."""
+ROTATION_TOL = 1e-6
+"""Largest `max |R0ᵀR0 - I|` of pose0's rotation `solve` accepts (`so3.is_rotation`): float64
+drift after thousands of compositions is ~1e-12, a float32 rotation's ~1e-7."""
 
 
 class BAStatus(eqx.Enumeration):
@@ -59,6 +63,10 @@ class BAStatus(eqx.Enumeration):
     too_few_points = "Fewer than 3 valid correspondences (mask, finite, in front of the camera)."
     too_few_inliers = "Too few correspondences fit the solution (fewer than 3 or min_inlier_ratio)."
     nonfinite = "The solver returned a non-finite pose."
+    invalid_input = (
+        "pose0's rotation is not a finite rotation (|R^T R - I| > 1e-6 or det R <= 0), or scale "
+        "is not a finite positive number."
+    )
 
 
 class BAResult(NamedTuple):
@@ -66,7 +74,8 @@ class BAResult(NamedTuple):
 
     Attributes:
         pose: world-to-camera `se3.Pose` (`x_c = R x_w + t`), rotation (3, 3), translation (3,);
-            `pose0` when the status is `too_few_points`, `too_few_inliers` or `nonfinite`.
+            `pose0` when the status is `too_few_points`, `too_few_inliers`, `nonfinite` or
+            `invalid_input`.
         covariance: (6, 6) covariance of `δ = [rho, phi]` in `pose = pose_hat · Exp(δ)`
             (metres², rad²); `1e6 · I` when it is not valid.
         cost: final robust cost `Σ rho(s_i)` in whitened units (pixels² / scale²).
@@ -255,7 +264,8 @@ def solve(
             point uses its left pixel only). None: all where `mask`.
         robust: "huber", "cauchy" or None (plain least squares).
         scale: `σ` in pixels: the noise standard deviation used to whiten and the kernel
-            threshold (see the module note).
+            threshold (see the module note); > 0. A Python number <= 0 or non-finite raises
+            `ValueError` at once; a traced one gives the status `invalid_input`.
         max_steps: most Levenberg-Marquardt steps (static).
         rtol, atol: optimistix's Cauchy termination: every component of the step `Δδ`
             below `atol + rtol |δ|` (metres, radians) and of the whitened residual change
@@ -275,8 +285,13 @@ def solve(
 
     Returns:
         `BAResult`. The pose is `pose0` (and the covariance `1e6 · I`) on `too_few_points`,
-        `too_few_inliers` and `nonfinite`; on `not_converged` and `singular_covariance` it is
-        the last iterate. Never NaN for finite `pose0` and camera. Unbatched; `jax.vmap` over
+        `too_few_inliers`, `nonfinite` and `invalid_input`; on `not_converged` and
+        `singular_covariance` it is the last iterate. Never NaN for finite `pose0` and camera.
+        `invalid_input` (checked in jit, it takes precedence over every other status): pose0's
+        rotation is not a rotation to `ROTATION_TOL` (`so3.is_rotation`: non-finite, not
+        orthogonal, or a reflection) or its translation is not finite, or `scale` is not
+        finite and positive. A concrete (not traced) `pose0` is not rejected at the call: the
+        status reports it, under `jit` and `vmap` alike. Unbatched; `jax.vmap` over
         problems of the same padded n (`in_axes=(0, 0, 0, 0, None)`).
 
     Compilation: one compiled solver per (n, dtype, max_steps, scale_covariance, backend)
@@ -285,6 +300,8 @@ def solve(
     """
     if backend not in ("optimistix", "jaxopt"):
         raise ValueError(f"backend must be 'optimistix' or 'jaxopt', got {backend!r}")
+    if isinstance(scale, int | float) and not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale must be a finite number of pixels > 0, got {scale!r}")
     kernel = robust_lib.index(robust)
     d = 3 if stereo else 2
     shapes = (jnp.shape(points_w), jnp.shape(observations), jnp.shape(mask))
@@ -370,6 +387,21 @@ def _solve(
     """`solve` on validated inputs in the stereo layout (obs (n, 3), dtype-converted)."""
     dtype = pw.dtype
     n = pw.shape[0]
+    input_ok = (
+        so3.is_rotation(pose0.rotation, ROTATION_TOL)
+        & jnp.all(jnp.isfinite(pose0.translation))
+        & jnp.isfinite(sigma)
+        & (sigma > 0)
+    )
+    # An invalid start is replaced by the identity so that the solve runs NaN-free; its result
+    # is discarded (status invalid_input, pose0 returned).
+    pose0_in = pose0
+    pose0 = jax.tree.map(
+        lambda a, b: jnp.where(input_ok, a, b),
+        pose0,
+        se3.Pose(jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype)),
+    )
+    sigma = jnp.where(input_ok, sigma, 1.0)
     left_ok = jnp.isfinite(obs[:, 0]) & jnp.isfinite(obs[:, 2])
     m = mask & jnp.isfinite(pw).all(-1) & left_ok
     mr = m & mask_right & jnp.isfinite(obs[:, 1])
@@ -438,12 +470,14 @@ def _solve(
         status,
         BAStatus.too_few_points,  # type: ignore[arg-type]
     )
+    status = BAStatus.where(input_ok, status, BAStatus.invalid_input)  # type: ignore[arg-type]
     failed = (
         (status == BAStatus.too_few_points)
         | (status == BAStatus.too_few_inliers)
         | (status == BAStatus.nonfinite)
+        | (status == BAStatus.invalid_input)
     )
-    pose = jax.tree.map(lambda a, b: jnp.where(failed, a, b), pose0, pose_hat)
+    pose = jax.tree.map(lambda a, b: jnp.where(failed, a, b), pose0_in, pose_hat)
     cov = jnp.where(failed, cov_lib.INVALID_VARIANCE * jnp.eye(6, dtype=dtype), cov)
     return BAResult(
         pose=pose,

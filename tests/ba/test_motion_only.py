@@ -262,3 +262,39 @@ def test_bad_input_gives_status_and_finite_pose0():
         mo.solve(start, pw, obs, np.ones(N, bool), CAM, robust="tukey")
     with pytest.raises(ValueError, match="backend"):
         mo.solve(start, pw, obs, np.ones(N, bool), CAM, backend="ceres")
+
+
+def test_invalid_pose0_or_scale_is_flagged_not_solved():
+    # pose0 that is no rotation (or not finite) gives invalid_input in jit, never ok; the same
+    # batch program as test_bad_input_gives_status_and_finite_pose0 (no new compile).
+    pw, obs = _observations(False, 1, seed=11)
+    start = _first(_perturbed_starts(1, 12))
+    r0 = np.asarray(start.rotation)
+    bad_rotations = {
+        "2 I": 2.0 * np.eye(3),
+        "diag(2, 1, 1)": np.diag([2.0, 1.0, 1.0]),
+        "reflection": -r0,
+        "nan": np.full((3, 3), np.nan),
+        "drift 1e-4": r0 + 1e-4,
+    }
+    rot = np.broadcast_to(r0, (DRAWS, 3, 3)).copy()
+    rot[: len(bad_rotations)] = np.stack(list(bad_rotations.values()))
+    trans = np.broadcast_to(np.asarray(start.translation), (DRAWS, 3)).copy()
+    trans[len(bad_rotations)] = np.nan  # a valid rotation with a NaN translation
+    solve = _batched(False, "huber")
+    mask = np.ones((DRAWS, N), bool)
+    res = solve(se3.Pose(jnp.asarray(rot), jnp.asarray(trans)), *_tile(pw[0]),
+                np.broadcast_to(obs[0], (DRAWS, N, 2)), mask, CAM)
+    invalid = np.asarray(res.status == mo.BAStatus.invalid_input)
+    k = len(bad_rotations) + 1
+    assert np.all(invalid[:k]), dict(zip([*bad_rotations, "nan"], invalid[:k], strict=True))
+    assert np.all(np.asarray(res.status == mo.BAStatus.ok)[k:])
+    np.testing.assert_array_equal(np.asarray(res.pose.rotation[:k]), rot[:k])  # pose0 back
+    # A Python scale <= 0 is refused at the call; a traced (array) one is a status.
+    for scale in (-1.0, 0.0, float("nan")):
+        with pytest.raises(ValueError, match="scale"):
+            mo.solve(start, pw[0], obs[0], np.ones(N, bool), CAM, scale=scale)
+    neg = _batched(False, "huber", scale=jnp.asarray(-1.0))(
+        _broadcast(start, DRAWS), *_tile(pw[0]), np.broadcast_to(obs[0], (DRAWS, N, 2)), mask, CAM
+    )
+    assert np.all(neg.status == mo.BAStatus.invalid_input)
