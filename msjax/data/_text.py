@@ -1,9 +1,12 @@
 """Strict parsing of numeric text tables (csv or whitespace), shared by the loaders.
 
 Every malformed file raises `DataFormatError` naming the file and the 1-based line:
-wrong column count (a truncated row is one), empty or non-numeric fields, non-finite values,
-and timestamps that are not strictly increasing. Lines starting with `#` and blank lines are
-skipped; a file whose name ends in `.gz` is decompressed transparently.
+wrong column count (a truncated row is one), empty or non-numeric fields, non-finite values
+(`nan`, `inf`, and numbers beyond float64 such as `1e400`), integers beyond int64, and
+timestamps that are not strictly increasing; bytes that are not UTF-8 text or a corrupt `.gz`
+raise it naming the file. A missing file raises `FileNotFoundError` naming the path. Lines
+starting with `#` and blank lines are skipped; a file whose name ends in `.gz` is decompressed
+transparently.
 
 Public names: `DataFormatError` (re-exported by `msjax.data`); helpers for the loaders: `Table`,
 `error`, `open_text`, `iter_rows`, `parse_int`, `read_table`, `check_increasing`,
@@ -13,6 +16,7 @@ Public names: `DataFormatError` (re-exported by `msjax.data`); helpers for the l
 import gzip
 import math
 import os
+import zlib
 from collections.abc import Iterator, Sequence
 from typing import IO, NamedTuple
 
@@ -62,13 +66,15 @@ def format_float(x: float) -> str:
 
 
 def _lines(path: PathLike) -> Iterator[tuple[int, str]]:
+    # Read whole, then close: a caller that stops at a bad row leaves no file open.
     try:
         with open_text(path) as f:
-            yield from enumerate(f, start=1)
-    except (OSError, EOFError, UnicodeDecodeError) as e:
+            text = f.readlines()
+    except (OSError, EOFError, UnicodeDecodeError, zlib.error) as e:
         if isinstance(e, FileNotFoundError):
             raise
         raise DataFormatError(f"{os.fspath(path)}: cannot be read as text: {e}") from e
+    yield from enumerate(text, start=1)
 
 
 class Table(NamedTuple):
@@ -124,12 +130,18 @@ def iter_rows(
         raise error(path, None, f"missing header line {list(header or ())}")
 
 
+_INT64 = (-(2**63), 2**63 - 1)
+
+
 def parse_int(path: PathLike, line: int, text: str, column: int) -> int:
-    """`int(text)`, or a `DataFormatError` naming file, line and (1-based) column."""
+    """`int(text)` within int64, or a `DataFormatError` naming file, line and (1-based) column."""
     try:
-        return int(text)
+        value = int(text)
     except ValueError:
         raise error(path, line, f"column {column} must be an integer, got {text!r}") from None
+    if not _INT64[0] <= value <= _INT64[1]:
+        raise error(path, line, f"column {column}: {text!r} does not fit in a 64-bit integer")
+    return value
 
 
 def read_table(

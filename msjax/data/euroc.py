@@ -20,6 +20,7 @@ Public names: `CameraInfo`, `read_imu`, `read_groundtruth`, `read_camera_yaml`, 
 
 import glob
 import json
+import math
 import os
 import re
 from typing import NamedTuple
@@ -47,6 +48,7 @@ from msjax.data.sequence import (
     LazyImages,
     Sequence,
     Trajectory,
+    read_image,
 )
 from msjax.geometry import se3
 from msjax.geometry.camera import PinholeCamera
@@ -103,11 +105,13 @@ def _data_file(path: PathLike, folders: tuple[str, ...]) -> str:
     return find_file(cands)
 
 
-def _stamped(path: str, columns: int | tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+def _stamped(
+    path: str, columns: int | tuple[int, ...]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     table = read_table(path, columns=columns, delimiter=",", int_columns=(0,))
     ns = table.integers[:, 0]
     check_increasing(path, ns, table.lines)
-    return seconds_from_ns(ns), table.values
+    return seconds_from_ns(ns), table.values, table.lines
 
 
 def read_imu(path: PathLike) -> ImuData:
@@ -118,10 +122,13 @@ def read_imu(path: PathLike) -> ImuData:
             (with or without `mav0/`) holding `imu0/`.
 
     Raises:
-        DataFormatError: rows without 7 numbers, non-integer or non-increasing ns (file:line).
+        DataFormatError: rows without 7 finite numbers (a NaN sample is refused here, naming
+            file:line; the filters skip NaN samples only when given them in memory),
+            non-integer, duplicated or decreasing ns (file:line).
+        FileNotFoundError: no such file or folder.
     """
     file = _data_file(path, ("imu0",))
-    t, v = _stamped(file, 7)
+    t, v, _ = _stamped(file, 7)
     return ImuData(t, v[:, 1:4].copy(), v[:, 4:7].copy())
 
 
@@ -136,10 +143,15 @@ def read_groundtruth(path: PathLike, *, fields: tuple[str, ...] | None = None) -
 
     Returns:
         `GroundTruth` of body (IMU) poses in the world (Vicon/Leica) frame, numpy float64.
+
+    Raises:
+        DataFormatError: rows without 17 (or 8) finite numbers, non-increasing ns, or a
+            quaternion that is zero or more than 1e-3 from unit (`Trajectory.checked`), at
+            file:line.
     """
     file = _data_file(path, _GT_FOLDERS)
-    t, v = _stamped(file, (17, 8))
-    traj = Trajectory(t, v[:, 1:4].copy(), v[:, 4:8].copy())
+    t, v, lines = _stamped(file, (17, 8))
+    traj = Trajectory.checked(t, v[:, 1:4], v[:, 4:8], path=file, lines=lines)
     if v.shape[1] == 8:
         return GroundTruth(traj)
     keep = ("velocities", "gyro_bias", "accel_bias") if fields is None else fields
@@ -171,7 +183,10 @@ def _numbers(path: str, fs, key: str, count: int | None = None) -> np.ndarray:
         vals.append(item.real())
     if count is not None and len(vals) != count:
         raise error(path, None, f"{key!r}: expected {count} numbers, got {len(vals)}")
-    return np.asarray(vals, dtype=np.float64)
+    out = np.asarray(vals, dtype=np.float64)
+    if not np.all(np.isfinite(out)):
+        raise error(path, None, f"{key!r}: non-finite value in {out.tolist()}")
+    return out
 
 
 def read_camera_yaml(path: PathLike) -> CameraInfo:
@@ -183,7 +198,10 @@ def read_camera_yaml(path: PathLike) -> CameraInfo:
             `rate_hz` and msjax's `modality` are optional.
 
     Raises:
-        DataFormatError: unparsable YAML (file:line) or missing/malformed keys (file).
+        DataFormatError: unparsable YAML (file:line) or missing/malformed keys (file): every
+            number must be finite, `T_BS` a rigid transform (rotation to 1e-6), `fu, fv > 0`,
+            the resolution two positive integers, `rate_hz` positive.
+        FileNotFoundError: no such file.
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -193,27 +211,43 @@ def read_camera_yaml(path: PathLike) -> CameraInfo:
     except (cv2.error, SystemError) as e:
         raise _yaml_error(path, e) from None
     try:
-        if not fs.isOpened():
-            raise error(path, None, "cannot be opened as OpenCV YAML (needs a %YAML:1.0 header)")
-        tbs = fs.getNode("T_BS")
-        if tbs.empty() or not tbs.isMap():
-            raise error(path, None, "missing key 'T_BS' (a map with rows, cols, data)")
-        m = _numbers(path, tbs, "data", 16).reshape(4, 4)
-        if np.abs(m[3] - [0, 0, 0, 1]).max() > 1e-9:
-            raise error(path, None, "T_BS: last row is not [0, 0, 0, 1]")
-        rot = m[:3, :3]
-        if np.abs(rot.T @ rot - np.eye(3)).max() > 1e-6 or np.linalg.det(rot) < 0:
-            raise error(path, None, "T_BS: the 3x3 block is not a rotation matrix")
-        k = _numbers(path, fs, "intrinsics", 4)
-        res = _numbers(path, fs, "resolution", 2)
-        dnode = fs.getNode("distortion_coefficients")
-        dist = np.zeros(4) if dnode.empty() else _numbers(path, fs, "distortion_coefficients")
-        rnode = fs.getNode("rate_hz")
-        rate = None if rnode.empty() else float(rnode.real())
-        mnode = fs.getNode("modality")
-        modality = None if mnode.empty() else mnode.string()
+        return _camera_info(path, fs)
+    except (cv2.error, SystemError) as e:
+        raise _yaml_error(path, e) from None
     finally:
         fs.release()
+
+
+def _camera_info(path: str, fs) -> CameraInfo:
+    if not fs.isOpened():
+        raise error(path, None, "cannot be opened as OpenCV YAML (needs a %YAML:1.0 header)")
+    tbs = fs.getNode("T_BS")
+    if tbs.empty() or not tbs.isMap():
+        raise error(path, None, "missing key 'T_BS' (a map with rows, cols, data)")
+    m = _numbers(path, tbs, "data", 16).reshape(4, 4)
+    if np.abs(m[3] - [0, 0, 0, 1]).max() > 1e-9:
+        raise error(path, None, "T_BS: last row is not [0, 0, 0, 1]")
+    rot = m[:3, :3]
+    with np.errstate(over="ignore", invalid="ignore"):
+        not_rotation = not (np.abs(rot.T @ rot - np.eye(3)).max() <= 1e-6) or np.linalg.det(rot) < 0
+    if not_rotation:
+        raise error(path, None, "T_BS: the 3x3 block is not a rotation matrix")
+    k = _numbers(path, fs, "intrinsics", 4)
+    if not (k[0] > 0 and k[1] > 0):
+        raise error(path, None, f"intrinsics: focal lengths must be > 0, got {k.tolist()}")
+    res = _numbers(path, fs, "resolution", 2)
+    if not np.all((res >= 1) & (res <= 1e6) & (res == np.round(res))):
+        raise error(path, None, f"resolution must be two positive integers, got {res.tolist()}")
+    dnode = fs.getNode("distortion_coefficients")
+    dist = np.zeros(4) if dnode.empty() else _numbers(path, fs, "distortion_coefficients")
+    rnode = fs.getNode("rate_hz")
+    rate = None
+    if not rnode.empty():
+        rate = float(rnode.real()) if (rnode.isReal() or rnode.isInt()) else float("nan")
+        if not (math.isfinite(rate) and rate > 0):
+            raise error(path, None, "rate_hz must be a positive number")
+    mnode = fs.getNode("modality")
+    modality = None if mnode.empty() else (mnode.string() if mnode.isString() else repr(mnode))
     if modality not in (None, "visible", "thermal"):
         raise error(path, None, f"modality must be visible or thermal, got {modality!r}")
     return CameraInfo(
@@ -226,20 +260,46 @@ def read_camera_yaml(path: PathLike) -> CameraInfo:
     )
 
 
-def _read_frames(csv: str) -> tuple[np.ndarray, list[str]]:
-    ns, names, lines = [], [], []
+def _image_path(csv: str, number: int, folder: str, name: str) -> str:
+    """`folder/name`, refusing a name that leaves `folder` (absolute, `..`, drive or NUL)."""
+    parts = name.replace("\\", "/").split("/")
+    if (
+        "\x00" in name
+        or os.path.isabs(name)
+        or name.startswith(("/", "\\"))
+        or os.path.splitdrive(name)[0]
+        or ".." in parts
+        or not name.strip()
+    ):
+        raise error(csv, number, f"image file name {name!r} leaves the folder {folder}")
+    path = os.path.join(folder, name)
+    # A symbolic link inside the folder that points outside it is refused too.
+    real_folder = os.path.realpath(folder)
+    if os.path.commonpath([real_folder, os.path.realpath(path)]) != real_folder:
+        raise error(csv, number, f"image file {name!r} resolves outside the folder {folder}")
+    return path
+
+
+def _read_frames(csv: str) -> tuple[np.ndarray, list[str], np.ndarray]:
+    """Times (s), image paths and csv line numbers of a camera's `data.csv`.
+
+    Every image must exist inside `camN/data/` (a file name naming another place is refused).
+    """
+    ns: list[int] = []
+    paths: list[str] = []
+    lines: list[int] = []
+    folder = os.path.join(os.path.dirname(csv), "data")
     for number, fields in iter_rows(csv, columns=2, delimiter=","):
         ns.append(parse_int(csv, number, fields[0], 1))
-        names.append(fields[1])
+        path = _image_path(csv, number, folder, fields[1])
+        if not os.path.isfile(path):
+            raise error(csv, number, f"image file {path} (frame {len(paths)}) does not exist")
+        paths.append(path)
         lines.append(number)
     ns_arr = np.asarray(ns, dtype=np.int64)
-    check_increasing(csv, ns_arr, np.asarray(lines))
-    folder = os.path.join(os.path.dirname(csv), "data")
-    paths = [os.path.join(folder, n) for n in names]
-    for p, number in zip(paths, lines, strict=True):
-        if not os.path.isfile(p):
-            raise error(csv, number, f"image file {p} does not exist")
-    return seconds_from_ns(ns_arr), paths
+    line_arr = np.asarray(lines, dtype=np.int64)
+    check_increasing(csv, ns_arr, line_arr)
+    return seconds_from_ns(ns_arr), paths, line_arr
 
 
 
@@ -265,29 +325,46 @@ def read_sequence(root: PathLike, *, name: str | None = None) -> Sequence:
         `cv2.imread(..., IMREAD_UNCHANGED)`), the IMU if `imu0/` exists, ground truth if found
         (see the module note), stereo pairs from `msjax.json` or `{"visible": ("cam0", "cam1")}`
         when both exist. A camera's modality is its YAML `modality` key, default "visible".
+
+    Raises:
+        FileNotFoundError: `root` or a required file (`camN/sensor.yaml`, `camN/data.csv`) is
+            missing.
+        DataFormatError: any malformed file (naming file:line, and the frame for images): a
+            csv row (see `read_imu`, `read_groundtruth`), a `sensor.yaml`, `msjax.json`, an
+            image name that leaves `camN/data/` (`../x`, an absolute path, a link outside) or
+            names no file, a first image whose size is not the YAML resolution, the two
+            cameras of a stereo pair with different frames. Images are read lazily: a frame
+            that is missing, undecodable, or differs in shape or dtype from frame 0 raises
+            `DataFormatError` naming the image and the frame index when it is read.
     """
     base = _base(root)
     if not os.path.isdir(base):
         raise FileNotFoundError(f"no such folder: {os.fspath(root)}")
     meta_path = os.path.join(base, _META_FILE)
-    meta: dict = {}
-    if os.path.isfile(meta_path):
-        try:
-            with open(meta_path, encoding="utf-8") as f:
-                meta = json.load(f)
-        except json.JSONDecodeError as e:
-            raise error(meta_path, e.lineno, f"invalid JSON: {e.msg}") from None
+    meta = _read_meta(meta_path) if os.path.isfile(meta_path) else {}
     cam_dirs = sorted(
         (d for d in os.listdir(base) if re.fullmatch(r"cam\d+", d)), key=lambda d: int(d[3:])
     )
-    names = {str(k): str(v) for k, v in meta.get("camera_names", {}).items()}
+    names = meta.get("camera_names", {})
     cameras = {}
+    frames: dict[str, tuple[str, np.ndarray]] = {}
     for cam in cam_dirs:
         folder = os.path.join(base, cam)
         info = read_camera_yaml(os.path.join(folder, "sensor.yaml"))
-        t, paths = _read_frames(find_file([os.path.join(folder, "data.csv")]))
-        cameras[names.get(cam, cam)] = CameraStream(
-            name=names.get(cam, cam),
+        csv = find_file([os.path.join(folder, "data.csv")])
+        t, paths, lines = _read_frames(csv)
+        if paths:
+            first = read_image(paths[0], frame=0)
+            w, h = info.resolution
+            if first.shape[:2] != (h, w):
+                raise DataFormatError(
+                    f"{paths[0]}: frame 0: image {first.shape[1]}x{first.shape[0]}, but "
+                    f"{os.path.join(folder, 'sensor.yaml')} says resolution {w}x{h}"
+                )
+        cam_name = names.get(cam, cam)
+        frames[cam_name] = (csv, lines)
+        cameras[cam_name] = CameraStream(
+            name=cam_name,
             modality=info.modality or "visible",
             camera=info.camera,
             resolution=info.resolution,
@@ -300,14 +377,21 @@ def read_sequence(root: PathLike, *, name: str | None = None) -> Sequence:
         read_imu(os.path.join(base, "imu0")) if os.path.isdir(os.path.join(base, "imu0")) else None
     )
     gt_file = _find_groundtruth(base)
-    fields = tuple(meta["groundtruth_fields"]) if "groundtruth_fields" in meta else None
+    fields = meta.get("groundtruth_fields")
     gt = read_groundtruth(gt_file, fields=fields) if gt_file else None
     if "stereo_pairs" in meta:
-        pairs = {k: (str(v[0]), str(v[1])) for k, v in meta["stereo_pairs"].items()}
+        pairs = meta["stereo_pairs"]
+        for pair, (left, right) in pairs.items():
+            for cam in (left, right):
+                if cam not in cameras:
+                    msg = f"stereo pair {pair!r} names unknown camera {cam!r}"
+                    raise error(meta_path, None, msg)
     elif "cam0" in cameras and "cam1" in cameras:
         pairs = {"visible": ("cam0", "cam1")}
     else:
         pairs = {}
+    for pair, (left, right) in pairs.items():
+        _check_stereo_frames(pair, cameras[left], frames[left], cameras[right], frames[right])
     default_name = os.path.basename(os.path.normpath(root))
     if default_name == "mav0":
         default_name = os.path.basename(os.path.dirname(os.path.abspath(root)))
@@ -322,6 +406,84 @@ def read_sequence(root: PathLike, *, name: str | None = None) -> Sequence:
         stereo_pairs=pairs,
         metadata=metadata,
     )
+
+
+def _check_stereo_frames(pair: str, left, left_rows, right, right_rows) -> None:
+    """Refuse a stereo pair whose right camera lacks a frame of the left one, or vice versa.
+
+    The pipelines pair stereo frames by index, so the two `data.csv` must list the same
+    timestamps; the message names the file and line of the first frame without a partner.
+    """
+    tl, tr = np.asarray(left.timestamps), np.asarray(right.timestamps)
+    (csv_l, lines_l), (csv_r, lines_r) = left_rows, right_rows
+    n = min(tl.shape[0], tr.shape[0])
+    differ = np.nonzero(tl[:n] != tr[:n])[0]
+    if differ.size:
+        k = int(differ[0])
+        raise error(
+            csv_r,
+            int(lines_r[k]),
+            f"frame {k} at {tr[k]!r} s, but {csv_l}:{int(lines_l[k])} has {tl[k]!r} s; stereo "
+            f"pair {pair!r} needs the same timestamps in both cameras",
+        )
+    if tl.shape[0] != tr.shape[0]:
+        short, long_, csv_long, lines_long = (
+            (csv_r, csv_l, csv_l, lines_l) if tr.shape[0] < tl.shape[0] else
+            (csv_l, csv_r, csv_r, lines_r)
+        )
+        raise error(
+            csv_long,
+            int(lines_long[n]),
+            f"frame {n} has no partner: {short} has only {n} frames (stereo pair {pair!r} needs "
+            f"the same frames in both cameras; {long_} has {max(tl.shape[0], tr.shape[0])})",
+        )
+
+
+def _read_meta(path: str) -> dict:
+    """`msjax.json`, with every field `read_sequence` uses type-checked (file:line or key)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            meta = json.load(f)
+    except json.JSONDecodeError as e:
+        raise error(path, e.lineno, f"invalid JSON: {e.msg}") from None
+    except (UnicodeDecodeError, RecursionError) as e:
+        raise error(path, None, f"cannot be read as JSON: {type(e).__name__}") from None
+    if not isinstance(meta, dict):
+        raise error(path, None, f"expected a JSON object, got {type(meta).__name__}")
+
+    def bad(key: str, want: str) -> DataFormatError:
+        return error(path, None, f"{key!r} must be {want}, got {meta[key]!r:.80}")
+
+    out: dict = {}
+    if "name" in meta:
+        if not isinstance(meta["name"], str):
+            raise bad("name", "a string")
+        out["name"] = meta["name"]
+    if "camera_names" in meta:
+        v = meta["camera_names"]
+        if not (isinstance(v, dict) and all(isinstance(x, str) for x in v.values())):
+            raise bad("camera_names", "an object of strings")
+        out["camera_names"] = v
+    if "groundtruth_fields" in meta:
+        v = meta["groundtruth_fields"]
+        allowed = ("velocities", "gyro_bias", "accel_bias")
+        if not (isinstance(v, list) and all(x in allowed for x in v)):
+            raise bad("groundtruth_fields", f"a list of {allowed}")
+        out["groundtruth_fields"] = tuple(v)
+    if "stereo_pairs" in meta:
+        v = meta["stereo_pairs"]
+        ok = isinstance(v, dict) and all(
+            isinstance(p, list) and len(p) == 2 and all(isinstance(c, str) for c in p)
+            for p in v.values()
+        )
+        if not ok:
+            raise bad("stereo_pairs", "an object of [left, right] camera names")
+        out["stereo_pairs"] = {str(k): (p[0], p[1]) for k, p in v.items()}
+    if "metadata" in meta:
+        if not isinstance(meta["metadata"], dict):
+            raise bad("metadata", "an object")
+        out["metadata"] = meta["metadata"]
+    return out
 
 
 def _write_csv(path: str, header: str, ns: np.ndarray, values: np.ndarray) -> None:

@@ -20,6 +20,7 @@ import numpy as np
 
 from msjax.data._text import PathLike, check_increasing, error, format_float, read_table
 from msjax.data.sequence import ImuData, Trajectory
+from msjax.errors import InputError
 
 _IMU_HEADER = ("Time", "dt", "accelX", "accelY", "accelZ", "omegaX", "omegaY", "omegaZ")
 _GPS_HEADER = ("Time", "X", "Y", "Z")
@@ -119,15 +120,19 @@ def read_poses(path: PathLike, times: PathLike | np.ndarray | None = None) -> Tr
         (n, 4) `[w, x, y, z]` with w >= 0.
 
     Raises:
-        DataFormatError: a row without 12 numbers, a rotation block that is not a rotation (to
-            1e-4, enough for the 7 significant digits KITTI prints), or times of the wrong length.
+        DataFormatError: a row without 12 finite numbers, a rotation block that is not a
+            rotation (to 1e-4, enough for the 7 significant digits KITTI prints), or times of
+            the wrong length (or a malformed `times.txt`), naming file:line.
+        InputError: `times` given as an array that is not finite and strictly increasing.
+        FileNotFoundError: no such file.
     """
     table = read_table(path, columns=12)
     m = table.values.reshape(-1, 3, 4)
     rot = m[:, :, :3]
-    gram_err = np.abs(np.einsum("nji,njk->nik", rot, rot) - np.eye(3)).max(axis=(1, 2))
-    det = np.linalg.det(rot) if len(rot) else np.zeros(0)
-    bad = np.nonzero((gram_err > 1e-4) | (det < 0))[0]
+    with np.errstate(over="ignore", invalid="ignore"):  # 1e308 entries: inf, then refused
+        gram_err = np.abs(np.einsum("nji,njk->nik", rot, rot) - np.eye(3)).max(axis=(1, 2))
+        det = np.linalg.det(rot) if len(rot) else np.zeros(0)
+        bad = np.nonzero(~(gram_err <= 1e-4) | ~(det > 0))[0]
     if bad.size:
         raise error(path, int(table.lines[bad[0]]), "the 3x3 block is not a rotation matrix")
     if times is None:
@@ -136,8 +141,8 @@ def read_poses(path: PathLike, times: PathLike | np.ndarray | None = None) -> Tr
         t = read_times(times)
     else:
         t = np.asarray(times, dtype=np.float64)
-        if t.ndim != 1 or np.any(np.diff(t) <= 0):
-            raise ValueError("times must be a strictly increasing (n,) array")
+        if t.ndim != 1 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+            raise InputError("times must be a finite, strictly increasing (n,) array")
     if t.shape[0] != len(m):
         raise error(path, None, f"{len(m)} poses but {t.shape[0]} times")
     return Trajectory(t, m[:, :, 3].copy(), matrix_to_quaternion(rot))

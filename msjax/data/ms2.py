@@ -20,12 +20,16 @@ poses as camera-to-first-camera (the loader calls them "absolute pose w.r.t. fir
 NOT READ: `gps_imu/data/*.txt` (its field layout is not documented in the sources above), so
 `imu` is None; `lidar/`, `proj_depth/`. MS2 ships no per-frame timestamps in the documented
 layout: time is `frame index / rate_hz` (frame index when `rate_hz` is None).
-Loading `calib.npy` unpickles it: read only files you trust.
+`calib.npy` is a pickled dict, but it is never unpickled as such (DESIGN.md §15): a restricted
+unpickler rebuilds only numpy arrays, numpy scalars and plain containers, so a crafted file (a
+`__reduce__` that calls `os.system`) is refused with `DataFormatError` and runs nothing.
 
 Public names: `read_sequence`.
 """
 
+import io
 import os
+import pickle
 
 import numpy as np
 
@@ -59,10 +63,23 @@ def _pngs(folder: str) -> list[str]:
 def _matrix(calib: dict, path: str, key: str, shape: tuple[int, ...]) -> np.ndarray:
     if key not in calib:
         raise error(path, None, f"missing key {key!r}")
-    m = np.asarray(calib[key], dtype=np.float64)
+    try:
+        m = np.asarray(calib[key], dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise error(path, None, f"{key!r} is not numeric: {type(calib[key]).__name__}") from None
     if m.size != int(np.prod(shape)):
         raise error(path, None, f"{key!r} has shape {m.shape}, expected {shape}")
-    return m.reshape(shape)
+    if not np.all(np.isfinite(m)):
+        raise error(path, None, f"{key!r} has non-finite values")
+    m = m.reshape(shape)
+    if key.startswith("R_"):
+        with np.errstate(over="ignore", invalid="ignore"):
+            ok = np.abs(m.T @ m - np.eye(3)).max() <= 1e-4 and np.linalg.det(m) > 0
+        if not ok:
+            raise error(path, None, f"{key!r} is not a rotation matrix (to 1e-4)")
+    if key.startswith("K_") and not (m[0, 0] > 0 and m[1, 1] > 0):
+        raise error(path, None, f"{key!r}: focal lengths must be > 0")
+    return m
 
 
 def _transform(calib: dict, path: str, r_key: str, t_key: str) -> np.ndarray:
@@ -81,14 +98,79 @@ def _pinhole(k: np.ndarray) -> PinholeCamera:
     return PinholeCamera(float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]))
 
 
+try:  # numpy 2 (numpy 1 pickles name numpy.core.multiarray: both map here)
+    from numpy._core import multiarray as _MULTIARRAY
+except ImportError:  # numpy 1
+    from numpy.core import multiarray as _MULTIARRAY  # type: ignore[no-redef]
+
+
+def _latin1_encode(text, encoding="latin1"):
+    """`_codecs.encode` as Python 2-era pickles use it for bytes: latin-1 text only."""
+    if not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
+        raise pickle.UnpicklingError("_codecs.encode is allowed for latin-1 text only")
+    return text.encode("latin1")
+
+
+class _CalibUnpickler(pickle.Unpickler):
+    """Unpickles numpy arrays, numpy scalars and plain containers, and nothing else.
+
+    `find_class` is the only way a pickle reaches code; it answers only the names numpy's
+    array pickling uses (`_reconstruct`, `ndarray`, `dtype`, `scalar`; either numpy 1's
+    `numpy.core` or numpy 2's `numpy._core` module path) and containers, so a pickle naming
+    `os.system`, `builtins.eval` or anything else is refused before it is called.
+    """
+
+    _NUMPY = {"_reconstruct", "scalar"}
+    _ALLOWED = {
+        ("numpy", "ndarray"): np.ndarray,
+        ("numpy", "dtype"): np.dtype,
+        ("builtins", "dict"): dict,
+        ("builtins", "list"): list,
+        ("builtins", "tuple"): tuple,
+        ("builtins", "complex"): complex,
+        ("collections", "OrderedDict"): dict,
+        ("_codecs", "encode"): _latin1_encode,
+    }
+
+    def find_class(self, module, name):
+        if module in ("numpy.core.multiarray", "numpy._core.multiarray") and name in self._NUMPY:
+            return getattr(_MULTIARRAY, name)  # the one implementation behind both paths
+        if (module, name) in self._ALLOWED:
+            return self._ALLOWED[(module, name)]
+        raise pickle.UnpicklingError(f"refusing to load {module}.{name}")
+
+
+def _read_npy(path: str):
+    """The object stored in a `.npy` file, unpickling object arrays with `_CalibUnpickler`."""
+    with open(path, "rb") as f:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+        elif version == (2, 0):
+            shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+        else:
+            raise ValueError(f"unsupported .npy version {version}")
+        if not dtype.hasobject:
+            f.seek(0)
+            return np.load(f, allow_pickle=False)
+        payload = f.read()
+    obj = _CalibUnpickler(io.BytesIO(payload)).load()
+    if isinstance(obj, np.ndarray) and obj.shape == () and obj.dtype.hasobject:
+        return obj.item()
+    return obj
+
+
 def _load_calib(path: str) -> dict:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no such file: {path}")
     try:
-        obj = np.load(path, allow_pickle=True)
-        calib = obj.item() if isinstance(obj, np.ndarray) and obj.shape == () else obj
-    except (OSError, ValueError) as e:
-        raise error(path, None, f"cannot be read as a .npy file: {e}") from None
+        calib = _read_npy(path)
+    except pickle.UnpicklingError as e:
+        raise error(path, None, f"not a plain calibration pickle: {e}") from None
+    except Exception as e:  # noqa: BLE001
+        # Malformed pickle or .npy bytes raise many types (EOFError, ValueError, TypeError,
+        # KeyError, struct.error, MemoryError...) from numpy's and pickle's reconstructors.
+        raise error(path, None, f"cannot be read as a .npy file: {type(e).__name__}: {e}") from None
     if not isinstance(calib, dict):
         raise error(path, None, f"expected a pickled dict, got {type(calib).__name__}")
     return calib
@@ -103,7 +185,13 @@ def _read_odom(folder: str, names: list[str]) -> np.ndarray | None:
         table = read_table(f, columns=(4, 16))
         if table.values.size != 16:
             raise error(f, None, f"expected a 4x4 pose (16 numbers), got {table.values.size}")
-        mats.append(table.values.reshape(4, 4))
+        m = table.values.reshape(4, 4)
+        with np.errstate(over="ignore", invalid="ignore"):
+            rot_err = np.abs(m[:3, :3].T @ m[:3, :3] - np.eye(3)).max()
+            ok = rot_err <= 1e-4 and np.linalg.det(m[:3, :3]) > 0
+        if not ok or np.abs(m[3] - [0, 0, 0, 1]).max() > 1e-9:
+            raise error(f, None, "not a rigid 4x4 pose (rotation to 1e-4, last row 0 0 0 1)")
+        mats.append(m)
     return np.stack(mats)
 
 
@@ -123,7 +211,13 @@ def read_sequence(root: PathLike, seq: str, *, rate_hz: float | None = None) -> 
         frame defined as the body frame at the first frame, `T_wb(k) = T_bc T_c0ck T_cb`.
 
     Raises:
-        DataFormatError: left/right file names differ, calib keys missing or malformed.
+        FileNotFoundError: `calib.npy` or an image folder is missing.
+        DataFormatError: `calib.npy` not a plain pickled dict of arrays (a pickle naming any
+            other code is refused, nothing is run), calib keys missing, non-finite, of the
+            wrong shape, rotations that are not rotations; image folders empty or with
+            different left/right names, a first image that cannot be decoded; an odometry
+            file that is not a rigid 4x4 pose. Later frames are read lazily: one that cannot
+            be decoded or differs from frame 0 raises `DataFormatError` naming file and frame.
     """
     root = os.fspath(root)
     sync = os.path.join(root, "sync_data", seq)
@@ -156,7 +250,7 @@ def read_sequence(root: PathLike, seq: str, *, rate_hz: float | None = None) -> 
             ("right", right_dir, f"K_{key}R", body_from_right),
         ):
             paths = [os.path.join(folder, f) for f in names]
-            h, w = read_image(paths[0]).shape[:2]
+            h, w = read_image(paths[0], frame=0).shape[:2]
             cam = f"{modality}_{side}"
             cameras[cam] = CameraStream(
                 name=cam,
@@ -175,10 +269,11 @@ def read_sequence(root: PathLike, seq: str, *, rate_hz: float | None = None) -> 
         world_from_body = body_from_rgb[None] @ odom @ cam_from_body[None]
         t = cameras["visible_left"].timestamps
         gt = GroundTruth(
-            Trajectory(
-                t.copy(),
-                world_from_body[:, :3, 3].copy(),
+            Trajectory.checked(
+                t,
+                world_from_body[:, :3, 3],
                 matrix_to_quaternion(world_from_body[:, :3, :3]),
+                name=os.path.join(root, "odom", seq, "rgb"),
             )
         )
     return Sequence(

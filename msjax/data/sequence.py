@@ -7,15 +7,24 @@ each camera's extrinsic is `T_bc`, camera to body (IMU): `x_b = R_bc x_c + t_bc`
 """
 
 import dataclasses
+import os
 from collections.abc import Callable, Mapping
+from collections.abc import Sequence as SequenceOf
 from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from msjax.data._text import DataFormatError
+from msjax.errors import InputError
 from msjax.geometry import quaternion, se3
 from msjax.geometry.camera import PinholeCamera, StereoRig
+
+QUATERNION_TOL = 1e-3
+"""Largest `| |q| - 1 |` of a trajectory row that `Trajectory.checked` accepts (printing to 6-7
+digits, as TUM and EuRoC files do, drifts by ~1e-7; a hand-typed `0.7071` by ~1e-5); a larger
+deviation, a zero or a non-finite quaternion is refused, naming the row."""
 
 
 class Trajectory(NamedTuple):
@@ -32,6 +41,72 @@ class Trajectory(NamedTuple):
     timestamps: Float[ArrayLike, " n"]
     positions: Float[ArrayLike, "n 3"]
     quaternions: Float[ArrayLike, "n 4"]
+
+    @classmethod
+    def checked(
+        cls,
+        timestamps: ArrayLike,
+        positions: ArrayLike,
+        quaternions: ArrayLike,
+        *,
+        path: str | os.PathLike | None = None,
+        lines: ArrayLike | None = None,
+        name: str = "trajectory",
+    ) -> "Trajectory":
+        """A validated trajectory of numpy float64 arrays, from rows read or built by hand.
+
+        Checks shapes `(n,)`, `(n, 3)`, `(n, 4)`, finite values, strictly increasing times, and
+        quaternions within `QUATERNION_TOL` of unit norm (a zero, a non-finite or a
+        far-from-unit quaternion is no rotation and is refused). Accepted rows are kept as
+        given, not renormalised, so a file reads back exactly as printed; the consumers
+        (`to_matrix` via `metrics`, `eval`) normalise. The plain
+        constructor checks nothing (it also builds pytrees inside `jit`); loaders and callers
+        at the Python boundary use this one.
+
+        Args:
+            timestamps, positions, quaternions: the rows (seconds, metres, `[w, x, y, z]`).
+            path, lines: the file and the (n,) 1-based line of each row, for the message:
+                then a `DataFormatError` "<path>:<line>: ..."; else `InputError` naming
+                `name` and the 0-based row.
+
+        Raises:
+            DataFormatError (with `path`) or InputError: the first bad row.
+        """
+        t = np.asarray(timestamps, dtype=np.float64)
+        p = np.asarray(positions, dtype=np.float64)
+        q = np.asarray(quaternions, dtype=np.float64)
+        n = t.shape[0] if t.ndim == 1 else -1
+        if t.ndim != 1 or p.shape != (n, 3) or q.shape != (n, 4):
+            raise InputError(
+                f"{os.fspath(path) if path is not None else name}: shapes {t.shape}, {p.shape}, "
+                f"{q.shape} are not (n,), (n, 3), (n, 4)"
+            )
+        line_of = None if lines is None else np.asarray(lines).reshape(-1)
+
+        def fail(i: int, message: str) -> InputError:
+            if path is not None:
+                where = f"{os.fspath(path)}:{int(line_of[i])}" if line_of is not None else (
+                    f"{os.fspath(path)}: row {i}"
+                )
+                return DataFormatError(f"{where}: {message}")
+            return InputError(f"{name} row {i}: {message}")
+
+        finite = np.isfinite(t) & np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(q), axis=1)
+        if not finite.all():
+            raise fail(int(np.argmin(finite)), "non-finite value")
+        if n > 1 and np.any(t[1:] <= t[:-1]):
+            i = int(np.argmax(t[1:] <= t[:-1])) + 1
+            kind = "duplicated" if t[i] == t[i - 1] else "decreasing"
+            raise fail(i, f"{kind} timestamp {t[i]!r} after {t[i - 1]!r}")
+        with np.errstate(over="ignore", invalid="ignore"):
+            big = np.max(np.abs(q), axis=1, initial=0.0)
+            norm = big * np.linalg.norm(q / np.where(big > 0, big, 1.0)[:, None], axis=1)
+        bad = ~(np.abs(norm - 1.0) <= QUATERNION_TOL)
+        if bad.any():
+            i = int(np.argmax(bad))
+            what = "zero" if norm[i] == 0 else f"norm {float(norm[i])!r}, not unit (to 1e-3)"
+            raise fail(i, f"quaternion {q[i].tolist()} is {what}: no rotation")
+        return cls(t.copy(), p.copy(), q.copy())
 
     @property
     def num_poses(self) -> int:
@@ -113,7 +188,9 @@ class LazyImages:
     """A read-only, indexable sequence of images produced on demand by `load(i)`.
 
     `len(images)` frames; `images[i]` calls `load(i)` (reading a file or rendering a frame)
-    every time, so a long sequence never sits in memory. Negative indices count from the end.
+    every time, so a long sequence never sits in memory. Negative indices count from the end;
+    an index out of range is a programming error (`IndexError`), a frame that cannot be read
+    or does not match the others is bad data (`DataFormatError`, see `from_files`).
     """
 
     def __init__(self, load: Callable[[int], np.ndarray], length: int):
@@ -137,24 +214,62 @@ class LazyImages:
         return (self[i] for i in range(self._length))
 
     @classmethod
-    def from_files(cls, paths: list[str]) -> "LazyImages":
-        """Images read from `paths` on access, at their stored bit depth (`read_image`)."""
+    def from_files(
+        cls,
+        paths: SequenceOf[str],
+        *,
+        shape: tuple[int, ...] | None = None,
+        dtype: np.dtype | type | None = None,
+    ) -> "LazyImages":
+        """Images read from `paths` on access, at their stored bit depth (`read_image`).
+
+        Every frame must match `shape` and `dtype` (each default: those of the first frame
+        read, so one odd frame anywhere in the sequence is caught); a frame that is missing,
+        cannot be decoded or differs raises `DataFormatError` naming the file and the frame
+        index when it is read.
+        """
         paths = list(paths)
-        return cls(lambda i: read_image(paths[i]), len(paths))
+        want: dict[str, object] = {
+            "shape": None if shape is None else tuple(shape),
+            "dtype": None if dtype is None else np.dtype(dtype),
+        }
+
+        def load(i: int) -> np.ndarray:
+            image = read_image(paths[i], frame=i)
+            if want["shape"] is None or want["dtype"] is None:
+                # The reference frame: frame 0 (read once), so every frame is compared with it.
+                first = image if i == 0 else read_image(paths[0], frame=0)
+                if want["shape"] is None:
+                    want["shape"] = first.shape
+                if want["dtype"] is None:
+                    want["dtype"] = first.dtype
+            if image.shape != want["shape"] or image.dtype != want["dtype"]:
+                raise DataFormatError(
+                    f"{paths[i]}: frame {i}: image {image.shape} {image.dtype}, expected "
+                    f"{want['shape']} {want['dtype']} (as the sequence's other frames)"
+                )
+            return image
+
+        return cls(load, len(paths))
 
 
-def read_image(path: str) -> np.ndarray:
+def read_image(path: str, *, frame: int | None = None) -> np.ndarray:
     """An image file at its stored bit depth and channels (8- or 16-bit PNG, BMP, ...).
 
-    Raises `DataFormatError` naming the file if it is missing or cannot be decoded.
+    Raises `DataFormatError` naming the file (and `frame`, when given) if it is missing or
+    cannot be decoded.
     """
     import cv2
 
-    from msjax.data._text import DataFormatError
-
-    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    which = "" if frame is None else f" (frame {frame})"
+    if not os.path.isfile(path):
+        raise DataFormatError(f"{path}: image file{which} does not exist")
+    try:
+        image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    except (cv2.error, SystemError) as e:
+        raise DataFormatError(f"{path}: image{which} cannot be decoded: {e}") from None
     if image is None:
-        raise DataFormatError(f"{path}: missing or cannot be decoded as an image")
+        raise DataFormatError(f"{path}: image{which} cannot be decoded")
     return image
 
 
@@ -184,9 +299,9 @@ class CameraStream:
 
     def __post_init__(self):
         if self.modality not in ("visible", "thermal"):
-            raise ValueError(f"camera {self.name}: modality must be visible or thermal")
+            raise InputError(f"camera {self.name}: modality must be visible or thermal")
         if len(self.images) != len(self.timestamps):
-            raise ValueError(
+            raise InputError(
                 f"camera {self.name}: {len(self.images)} images but "
                 f"{len(self.timestamps)} timestamps"
             )
@@ -217,7 +332,7 @@ class Sequence:
         for pair, (left, right) in self.stereo_pairs.items():
             for cam in (left, right):
                 if cam not in self.cameras:
-                    raise ValueError(f"stereo pair {pair!r} names unknown camera {cam!r}")
+                    raise InputError(f"stereo pair {pair!r} names unknown camera {cam!r}")
 
     def stereo_rig(self, pair: str) -> StereoRig:
         """The `StereoRig` of a stereo pair, from the two cameras' extrinsics."""

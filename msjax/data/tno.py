@@ -26,11 +26,15 @@ from msjax.geometry.camera import PinholeCamera
 def _frames(folder: str, suffix: str) -> dict[int, str]:
     if not os.path.isdir(folder):
         raise FileNotFoundError(f"no such folder: {folder}")
-    out = {}
+    out: dict[int, str] = {}
     for name in os.listdir(folder):
         m = re.fullmatch(r"(\d+)" + suffix + r"\.png", name)
         if m:
-            out[int(m.group(1))] = os.path.join(folder, name)
+            number = int(m.group(1))
+            if number in out:
+                other = os.path.basename(out[number])
+                raise DataFormatError(f"{folder}: {name} and {other} are both frame {number}")
+            out[number] = os.path.join(folder, name)
     if not out:
         raise DataFormatError(f"{folder}: no <number>{suffix}.png images")
     return out
@@ -50,8 +54,12 @@ def read_pairs(root: PathLike, *, name: str | None = None) -> Sequence:
         nominal intrinsics (module note), timestamps = frame index, no IMU or ground truth.
 
     Raises:
-        DataFormatError: frame numbers of the two folders differ, or the first images of the
-            two cameras differ in size.
+        FileNotFoundError: `visual/` or `thermal/` is missing.
+        DataFormatError: a folder without images, two files with one frame number, frame
+            numbers of the two folders differ, a first image that cannot be decoded, or the
+            first images of the two cameras differ in size. Later frames are read lazily: one
+            that cannot be decoded or differs from frame 0 in shape or dtype raises
+            `DataFormatError` naming the file and frame when it is read.
     """
     root = os.fspath(root)
     vis = _frames(os.path.join(root, "visual"), "v")
@@ -60,8 +68,8 @@ def read_pairs(root: PathLike, *, name: str | None = None) -> Sequence:
         only = sorted(set(vis) ^ set(thr))
         raise DataFormatError(f"{root}: frames without a partner in the other modality: {only}")
     numbers = sorted(vis)
-    shape = read_image(vis[numbers[0]]).shape[:2]
-    if read_image(thr[numbers[0]]).shape[:2] != shape:
+    shape = read_image(vis[numbers[0]], frame=0).shape[:2]
+    if read_image(thr[numbers[0]], frame=0).shape[:2] != shape:
         raise DataFormatError(f"{root}: visual and thermal images differ in size")
     h, w = shape
     camera = PinholeCamera(float(w), float(w), w / 2.0, h / 2.0)

@@ -37,7 +37,10 @@ def read_tum(path: PathLike, *, duplicates: Literal["raise", "keep_first"] = "ra
         quaternions (n, 4) scalar-first `[w, x, y, z]`.
 
     Raises:
-        DataFormatError: a row without 8 numbers, or times not strictly increasing (file:line).
+        DataFormatError: a row without 8 finite numbers, times not strictly increasing, or a
+            quaternion that is zero or more than 1e-3 from unit norm (`Trajectory.checked`;
+            smaller drift is accepted as stored), naming file:line.
+        FileNotFoundError: no such file.
     """
     table = read_table(path, columns=8)
     v, lines = table.values, table.lines
@@ -48,7 +51,7 @@ def read_tum(path: PathLike, *, duplicates: Literal["raise", "keep_first"] = "ra
         raise ValueError(f"duplicates must be 'raise' or 'keep_first', got {duplicates!r}")
     check_increasing(path, v[:, 0], lines)
     quaternions = np.concatenate([v[:, 7:8], v[:, 4:7]], axis=1)
-    return Trajectory(v[:, 0].copy(), v[:, 1:4].copy(), quaternions)
+    return Trajectory.checked(v[:, 0], v[:, 1:4], quaternions, path=path, lines=lines)
 
 
 def write_tum(path: PathLike, trajectory: Trajectory) -> None:

@@ -177,3 +177,151 @@ def test_real_euroc_v102(shared_data):
     full = read_groundtruth(shared_data / "evo_fixtures" / "V102_groundtruth.csv")
     assert full.trajectory.num_poses == 16702
     np.testing.assert_array_equal(full.trajectory.positions[0], [0.515356, 1.996773, 0.971104])
+
+
+# --------------------------------------------------------------------------- malformed folders
+
+
+def _tiny(root, frames=4):
+    """A small 2-camera EuRoC folder (8x6 uint8 images, IMU, ground truth); its mav0 path."""
+    rng = np.random.default_rng(0)
+    t = (1_000_000_000 + np.arange(frames) * 50_000_000) / 1e9
+    images = [rng.integers(0, 255, (6, 8), dtype=np.uint8) for _ in range(frames)]
+    cams = {
+        c: CameraStream(c, "visible", PinholeCamera(10.0, 10.0, 4.0, 3.0), (8, 6),
+                        se3.Pose(np.eye(3), np.zeros(3)), t,
+                        LazyImages(lambda i: images[i], frames))
+        for c in ("cam0", "cam1")
+    }  # fmt: skip
+    imu_t = (1_000_000_000 + np.arange(10) * 5_000_000) / 1e9
+    imu = ImuData(imu_t, rng.normal(size=(10, 3)), rng.normal(size=(10, 3)))
+    gt = GroundTruth(Trajectory(imu_t, np.zeros((10, 3)), np.tile([1.0, 0, 0, 0], (10, 1))))
+    return write_sequence(Sequence("tiny", cams, imu, gt, {"visible": ("cam0", "cam1")}), root)
+
+
+def _read_rows(path):
+    with open(path, encoding="utf-8") as f:
+        return f.read().splitlines()
+
+
+def _rewrite_line(path, line, text):
+    rows = _read_rows(path)
+    rows[line - 1] = text
+    with open(path, "w", encoding="utf-8") as f:
+        f.write("\n".join(rows) + "\n")
+
+
+def test_malformed_image_is_named_with_its_frame(tmp_path):
+    import cv2
+
+    base = _tiny(tmp_path)
+    data = os.path.join(base, "cam0", "data")
+    names = sorted(os.listdir(data))
+    cv2.imwrite(os.path.join(data, names[2]), np.zeros((7, 8), np.uint8))  # wrong size
+    with open(os.path.join(data, names[3]), "wb") as f:
+        f.write(b"\x89PNG not really")  # undecodable
+    images = read_sequence(tmp_path).cameras["cam0"].images
+    images[1]
+    with pytest.raises(DataFormatError, match=rf"{names[2]}: frame 2: image \(7, 8\)"):
+        images[2]
+    with pytest.raises(DataFormatError, match=rf"{names[3]}: image \(frame 3\) cannot be decoded"):
+        images[3]
+    # Frame 0 is checked against sensor.yaml's resolution at load.
+    cv2.imwrite(os.path.join(data, names[0]), np.zeros((6, 9), np.uint8))
+    with pytest.raises(DataFormatError, match="frame 0: image 9x6, but .*resolution 8x6"):
+        read_sequence(tmp_path)
+
+
+def test_missing_image_names_csv_line(tmp_path):
+    base = _tiny(tmp_path)
+    data = os.path.join(base, "cam1", "data")
+    os.remove(os.path.join(data, sorted(os.listdir(data))[1]))
+    with pytest.raises(DataFormatError, match=r"cam1/data\.csv:3: image file .* \(frame 1\)"):
+        read_sequence(tmp_path)
+
+
+def test_shorter_right_camera_names_the_unpaired_frame(tmp_path):
+    base = _tiny(tmp_path)
+    csv = os.path.join(base, "cam1", "data.csv")
+    rows = _read_rows(csv)
+    with open(csv, "w", encoding="utf-8") as f:
+        f.write("\n".join(rows[:-1]) + "\n")  # cam1 lacks the last frame
+    with pytest.raises(DataFormatError, match=r"cam0/data\.csv:5: frame 3 has no partner"):
+        read_sequence(tmp_path)
+    _rewrite_line(csv, 2, rows[1].replace("1000000000,", "1000000001,", 1).split(",")[0]
+                  + ",1000000000.png")  # fmt: skip
+    with pytest.raises(DataFormatError, match=r"cam1/data\.csv:2: frame 0 at"):
+        read_sequence(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "text",
+    [b"\x00\xff\xfe garbage", b"%YAML:1.0\nT_BS: [1, 2\n", b"%YAML:1.0\nT_BS: 3\n",
+     b"%YAML:1.0\nT_BS:\n  data: [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]\n"
+     b"intrinsics: [.nan, 1, 1, 1]\nresolution: [8, 6]\n",
+     b"%YAML:1.0\nT_BS:\n  data: [2, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]\n"],
+    ids=["bytes", "unclosed", "not a map", "nan intrinsics", "not a rotation"],
+)
+def test_garbage_sensor_yaml(tmp_path, text):
+    base = _tiny(tmp_path)
+    with open(os.path.join(base, "cam0", "sensor.yaml"), "wb") as f:
+        f.write(text)
+    with pytest.raises(DataFormatError, match=r"cam0/sensor\.yaml"):
+        read_sequence(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("row", "message"),
+    [("1000005000,nan,0,0,0,0,0", r"imu0/data\.csv:3: non-finite value 'nan' in column 2"),
+     ("1000000000,0,0,0,0,0,0", r"imu0/data\.csv:3: duplicated timestamp"),
+     ("999999999,0,0,0,0,0,0", r"imu0/data\.csv:3: decreasing timestamp"),
+     ("1000005000,0,0,0,0,0", r"imu0/data\.csv:3: expected 7 columns, got 6")],
+    ids=["nan", "duplicated", "decreasing", "truncated"],
+)
+def test_bad_imu_row_names_file_and_line(tmp_path, row, message):
+    base = _tiny(tmp_path)
+    _rewrite_line(os.path.join(base, "imu0", "data.csv"), 3, row)
+    with pytest.raises(DataFormatError, match=message):
+        read_sequence(tmp_path)
+
+
+@pytest.mark.parametrize("name", ["../../../../etc/passwd", "/etc/passwd", "..\\x.png",
+                                  "sub/../../x.png"])
+def test_image_name_leaving_the_dataset_is_refused(tmp_path, name):
+    base = _tiny(tmp_path)
+    _rewrite_line(os.path.join(base, "cam0", "data.csv"), 3, f"1000050000,{name}")
+    with pytest.raises(DataFormatError, match=r"cam0/data\.csv:3: image file name .* leaves"):
+        read_sequence(tmp_path)
+
+
+def test_image_link_leaving_the_dataset_is_refused(tmp_path):
+    base = _tiny(tmp_path)
+    outside = tmp_path / "outside.png"
+    outside.write_bytes(b"secret")
+    os.symlink(outside, os.path.join(base, "cam0", "data", "link.png"))
+    _rewrite_line(os.path.join(base, "cam0", "data.csv"), 3, "1000050000,link.png")
+    with pytest.raises(DataFormatError, match=r"cam0/data\.csv:3: .* resolves outside"):
+        read_sequence(tmp_path)
+
+
+def test_zero_quaternion_groundtruth_row_names_line(tmp_path):
+    base = _tiny(tmp_path)
+    gt = os.path.join(base, "state_groundtruth_estimate0", "data.csv")
+    row = _read_rows(gt)[4].split(",")
+    row[4:8] = ["0", "0", "0", "0"]
+    _rewrite_line(gt, 5, ",".join(row))
+    with pytest.raises(DataFormatError, match=r"data\.csv:5: quaternion .* is zero"):
+        read_sequence(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "meta", ["[1, 2]", '{"stereo_pairs": {"v": ["cam0", "cam9"]}}', '{"stereo_pairs": 3}',
+             '{"camera_names": {"cam0": 5}}', '{"groundtruth_fields": ["x"]}', '{"name": 1',
+             '{"metadata": []}'],
+)
+def test_bad_msjax_json(tmp_path, meta):
+    base = _tiny(tmp_path)
+    with open(os.path.join(base, "msjax.json"), "w", encoding="utf-8") as f:
+        f.write(meta)
+    with pytest.raises(DataFormatError, match=r"msjax\.json"):
+        read_sequence(tmp_path)

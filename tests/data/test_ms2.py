@@ -89,3 +89,54 @@ def test_calib_missing_key(tmp_path, rng):
     np.save(tmp_path / "sync_data" / SEQ / "calib.npy", calib, allow_pickle=True)
     with pytest.raises(DataFormatError, match=r"calib\.npy: missing key 'K_thrL'"):
         read_sequence(tmp_path, SEQ)
+
+
+class _Evil:
+    """Unpickling this would call os.system (the marker file shows whether it ran)."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_malicious_calib_pickle_is_refused_and_runs_nothing(tmp_path, rng):
+    _fixture(tmp_path, rng)
+    marker = tmp_path / "pwned"
+    calib = _calib()
+    calib["K_rgbL"] = _Evil(marker)
+    np.save(tmp_path / "sync_data" / SEQ / "calib.npy", calib, allow_pickle=True)
+    with pytest.raises(DataFormatError, match=r"calib\.npy: not a plain calibration pickle: "
+                                              r"refusing to load posix\.system"):
+        read_sequence(tmp_path, SEQ)
+    assert not marker.exists()
+    # builtins.eval / getattr chains are refused the same way.
+    import pickle
+
+    class _Eval:
+        def __reduce__(self):
+            return (eval, ("1 + 1",))
+
+    with open(tmp_path / "sync_data" / SEQ / "calib.npy", "wb") as f:
+        np.lib.format.write_array_header_1_0(
+            f, {"descr": "|O", "fortran_order": False, "shape": ()})
+        pickle.dump(_Eval(), f, protocol=3)
+    with pytest.raises(DataFormatError, match=r"refusing to load builtins\.eval"):
+        read_sequence(tmp_path, SEQ)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [("R_rgbR", 2 * np.eye(3), "not a rotation"), ("K_thrL", np.full((3, 3), np.nan),
+     "non-finite"), ("T_thrR", "abc", "not numeric"), ("K_rgbR", np.zeros((3, 3)), "focal")],
+)
+def test_calib_malformed_values(tmp_path, rng, key, value, message):
+    _fixture(tmp_path, rng)
+    calib = _calib()
+    calib[key] = value
+    np.save(tmp_path / "sync_data" / SEQ / "calib.npy", calib, allow_pickle=True)
+    with pytest.raises(DataFormatError, match=rf"calib\.npy: '{key}'.*{message}"):
+        read_sequence(tmp_path, SEQ)

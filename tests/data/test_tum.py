@@ -31,8 +31,10 @@ def test_round_trip_exact_and_evo_reads_it(tmp_path, rng):
 
 def test_scalar_last_order(tmp_path):
     path = tmp_path / "t.txt"
-    path.write_text("0 1 2 3 0.1 0.2 0.3 0.9\n")
-    np.testing.assert_array_equal(read_tum(path).quaternions, [[0.9, 0.1, 0.2, 0.3]])
+    # A unit quaternion (norm 1 to 1e-15): files with |q| off by more than 1e-3 are refused.
+    path.write_text("0 1 2 3 0.1 0.3 0.5 0.806225774829855\n")
+    np.testing.assert_array_equal(read_tum(path).quaternions,
+                                  [[0.806225774829855, 0.1, 0.3, 0.5]])
 
 
 def test_bad_rows(tmp_path):
@@ -66,3 +68,25 @@ def test_real_euroc_original_groundtruth_gzipped(shared_data):
     # Quaternions are stored as written (6 decimals; the file's worst row is 2.1e-5 off unit
     # norm): readers do not renormalise, metrics and filters do.
     np.testing.assert_allclose(np.linalg.norm(traj.quaternions, axis=1), 1.0, atol=5e-5)
+
+
+@pytest.mark.parametrize(
+    ("row", "message"),
+    [("1 1 2 3 0 0 0 0", r"t\.txt:3: quaternion \[0\.0, 0\.0, 0\.0, 0\.0\] is zero"),
+     ("1 1 2 3 0 0 0 2", r"t\.txt:3: quaternion .* is norm 2\.0, not unit"),
+     ("1 1 2 3 0 0 0 nan", r"t\.txt:3: non-finite value 'nan'"),
+     ("1 1 2 3 0 0 0 1e400", r"t\.txt:3: non-finite value '1e400'")],
+    ids=["zero", "norm 2", "nan", "overflow"],
+)
+def test_rows_that_are_no_rotation_are_refused(tmp_path, row, message):
+    # What makes `msjax eval` refuse such a file (exit 2, the message naming file:line).
+    path = tmp_path / "t.txt"
+    path.write_text(f"# t x y z qx qy qz qw\n0 0 0 0 0 0 0 1\n{row}\n")
+    with pytest.raises(DataFormatError, match=message):
+        read_tum(path)
+
+
+def test_small_norm_drift_is_accepted_as_printed(tmp_path):
+    path = tmp_path / "t.txt"
+    path.write_text("0 0 0 0 0 0 0.7071 0.7071\n")  # |q| - 1 = -1.5e-5, within 1e-3
+    np.testing.assert_array_equal(read_tum(path).quaternions, [[0.7071, 0, 0, 0.7071]])
