@@ -36,8 +36,10 @@ def main() -> int:
                               faults=faults.FaultOptions())  # fmt: skip
     wall = time.perf_counter() - start
     print(result.table())
-    print(f"{args.runs} runs of {args.seconds:g} s at {args.rate:g} Hz: {wall:.1f} s wall "
-          f"(compile {result.compile_seconds:.1f} s, runs {result.total_seconds:.1f} s)")
+    print(
+        f"{args.runs} runs of {args.seconds:g} s at {args.rate:g} Hz: {wall:.1f} s wall "
+        f"(compile {result.compile_seconds:.1f} s, runs {result.total_seconds:.1f} s)"
+    )
     none = next(r for r in result.reports if r.name == "none")
     checks = {
         "non_finite_zero": all(r.non_finite == 0 for r in result.reports),

@@ -41,7 +41,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 from msjax.errors import InputError
 from msjax.eval import metrics
@@ -68,18 +68,18 @@ class FaultParams(NamedTuple):
         outlier_translation (m), outlier_rotation (rad), imu_jitter (s), vo_jitter (s).
     """
 
-    blackout_seconds: Float[Array, ""]
-    drop_probability: Float[Array, ""]
-    duplicate_probability: Float[Array, ""]
-    spike_probability: Float[Array, ""]
-    spike_accel: Float[Array, ""]
-    spike_gyro: Float[Array, ""]
-    nan_probability: Float[Array, ""]
-    outlier_probability: Float[Array, ""]
-    outlier_translation: Float[Array, ""]
-    outlier_rotation: Float[Array, ""]
-    imu_jitter: Float[Array, ""]
-    vo_jitter: Float[Array, ""]
+    blackout_seconds: Float[ArrayLike, ""]
+    drop_probability: Float[ArrayLike, ""]
+    duplicate_probability: Float[ArrayLike, ""]
+    spike_probability: Float[ArrayLike, ""]
+    spike_accel: Float[ArrayLike, ""]
+    spike_gyro: Float[ArrayLike, ""]
+    nan_probability: Float[ArrayLike, ""]
+    outlier_probability: Float[ArrayLike, ""]
+    outlier_translation: Float[ArrayLike, ""]
+    outlier_rotation: Float[ArrayLike, ""]
+    imu_jitter: Float[ArrayLike, ""]
+    vo_jitter: Float[ArrayLike, ""]
 
 
 _CLASS_FIELDS = {
@@ -211,8 +211,8 @@ def draw(
     frame_times: Float[Array, " m"],
     frame_steps: Array,
     num_steps: int,
-    duration: float,
-    imu_dt: float,
+    duration: float | Array,
+    imu_dt: float | Array,
 ) -> FaultDraw:
     """The faults of one run, drawn from its key (jit- and vmap-able; module docstring).
 
@@ -279,7 +279,7 @@ def deduplicate(frame_time: Float[Array, " n"], has: Bool[Array, " n"]) -> Bool[
     return has & (frame_time > before)
 
 
-def _jittered_imu(ideal: imu.ImuMeasurements, jitter: Array, dt: float):
+def _jittered_imu(ideal: imu.ImuMeasurements, jitter: Array, dt: float | Array):
     """(gyro, accel) offsets `ideal(t_k + δ_k) - ideal(t_k)` for the first n samples."""
     samples = jnp.concatenate([ideal.gyro, ideal.accel], axis=-1)  # (n + 1, 6)
     fwd = samples[1:] - samples[:-1]  # (n, 6), slope over [t_k, t_{k+1}]

@@ -518,7 +518,7 @@ def _fault_chunk_fn():
 
     One function object (cached), so every study and class reuses its compilation.
     """
-    model = measurements.RelativePose()
+    model = model_of("relative")
 
     def one(key, index, fault, scen, params, guards):
         inputs, initial, draw, delivered = fault_injection.simulate_run(
@@ -773,6 +773,7 @@ def run_command(args: argparse.Namespace) -> int:
         )
     except ValueError as err:
         raise SystemExit(f"msjax montecarlo: {err}") from None
+    assert isinstance(result, StudyResult)  # no faults: the drift study
     report = result.to_json()
     lo, hi = result.anees_band
     print(f"{result.config['runs']} runs, {args.mode} mode, {args.sequence}, "
