@@ -38,9 +38,17 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from msjax.errors import InputError
 from msjax.filters import ins
 from msjax.filters.imu import ImuNoise
-from msjax.filters.state import ERROR_DIM, NominalState, boxminus, boxplus
+from msjax.filters.state import (
+    ERROR_DIM,
+    NominalState,
+    boxminus,
+    boxplus,
+    check_nominal,
+    is_traced,
+)
 from msjax.geometry import quaternion, so3
 
 P = slice(0, 3)
@@ -367,10 +375,19 @@ def initial_state(
     Returns:
         The state; the clone equals the pose and its covariance rows/columns copy those of
         (δp, δθ) (fully correlated, as after `clone`).
+
+    Raises:
+        InputError: concrete inputs only: a non-finite field, a zero or non-unit quaternion
+            (`state.check_nominal`), or a negative or non-finite sigma. Traced inputs cannot
+            raise: a bad quaternion becomes NaN, and every `run` step is then skipped and
+            flagged `IMU_SKIPPED` (the state is never run on a made-up attitude).
     """
+    nominal = check_nominal(nominal, "initial_state: nominal")
     s = jnp.asarray(sigmas)
     if s.shape != (ERROR_DIM,):
         raise ValueError(f"sigmas must have shape ({ERROR_DIM},), got {tuple(s.shape)}")
+    if not is_traced(s) and not bool(jnp.all(jnp.isfinite(s) & (s >= 0))):
+        raise InputError(f"initial_state: sigmas must be finite and >= 0, got {s.tolist()}")
     dtype = jnp.result_type(nominal.position, s)
     nominal = NominalState(*(jnp.asarray(f, dtype) for f in nominal))
     p = jnp.zeros((DIM, DIM), dtype).at[:ERROR_DIM, :ERROR_DIM].set(jnp.diag(s.astype(dtype) ** 2))

@@ -13,9 +13,12 @@ Table 3). Every function broadcasts over leading (batch) axes.
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from msjax.errors import InputError
 from msjax.geometry import quaternion
 from msjax.geometry._utils import as_float, check_last_dims
 from msjax.geometry.se3 import Pose
@@ -28,6 +31,11 @@ STATE_DIM = 19
 
 GRAVITY = (0.0, 0.0, -9.81)
 """Default gravity vector in the z-up world frame (m/s², DESIGN.md §2)."""
+
+UNIT_TOL = 1e-6
+"""Largest `| |q| - 1 |` `check_nominal` accepts in a state's quaternion (float32 rounding of a
+unit quaternion is ~1e-7; a hand-typed `[0.7071, 0.7071, 0, 0]` is off by ~1e-5 and is refused:
+build it with `make_state`, which renormalises)."""
 
 _SIZES = (3, 3, 4, 3, 3, 3)
 _NAMES = ("position", "velocity", "quaternion", "accel_bias", "gyro_bias", "gravity")
@@ -73,6 +81,51 @@ def _checked(x: NominalState, name: str = "x") -> NominalState:
             for f, s in zip(fields, _SIZES, strict=True)
         )
     )
+
+
+def is_traced(*trees) -> bool:
+    """Whether any leaf of `trees` is a JAX tracer (inside `jit`, `vmap`, `grad`)."""
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(trees))
+
+
+def _check_quaternion_rows(name: str, q: np.ndarray) -> None:
+    """Raise `InputError` at the first zero or non-finite row of a concrete (..., 4) `q`."""
+    flat = np.asarray(q, dtype=np.float64).reshape(-1, 4)
+    with np.errstate(over="ignore", invalid="ignore"):
+        bad = ~np.all(np.isfinite(flat), axis=-1) | ~np.any(flat != 0, axis=-1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        where = f" (row {i})" if flat.shape[0] > 1 else ""
+        raise InputError(
+            f"{name}{where} is {flat[i].tolist()}: a zero or non-finite quaternion is no rotation"
+        )
+
+
+def check_nominal(x: NominalState, name: str = "nominal") -> NominalState:
+    """`x` validated where it enters a filter (`eskf.initial_state`, DESIGN.md §15).
+
+    Concrete `x` (not traced): raises `InputError` naming the field when a field is not finite
+    or the quaternion is zero or not unit to `UNIT_TOL`. Traced `x` (under `jit` / `vmap`,
+    where nothing can be raised): returned with the quaternion set to NaN wherever it is not
+    a finite unit quaternion, so the filter's steps are not finite and are skipped and flagged
+    (`eskf.IMU_SKIPPED` on every step), instead of running on a made-up attitude.
+    """
+    if not is_traced(x):
+        for fname, field in zip(_NAMES, x, strict=True):
+            f = np.asarray(field, dtype=np.float64)
+            if not np.all(np.isfinite(f)):
+                raise InputError(f"{name}.{fname} is not finite: {f.tolist()}")
+        _check_quaternion_rows(f"{name}.quaternion", np.asarray(x.quaternion))
+        n = np.linalg.norm(np.asarray(x.quaternion, dtype=np.float64), axis=-1)
+        if np.any(np.abs(n - 1.0) > UNIT_TOL):
+            raise InputError(
+                f"{name}.quaternion has norm {float(np.max(np.abs(n - 1.0))) + 1.0!r}, not 1 "
+                f"(to {UNIT_TOL}); renormalise it (state.make_state does)"
+            )
+        return x
+    q = as_float(x.quaternion)
+    ok = quaternion.is_unit(q, UNIT_TOL)
+    return x._replace(quaternion=jnp.where(ok[..., None], q, jnp.nan))
 
 
 def boxplus(x: NominalState, dx: Float[ArrayLike, "*b 18"]) -> NominalState:
@@ -151,7 +204,9 @@ def make_state(
 
     Args:
         position: (..., 3) `p_wb` (m).
-        quaternion_wb: (..., 4) `q_wb` `[w, x, y, z]` (renormalised).
+        quaternion_wb: (..., 4) `q_wb` `[w, x, y, z]` (renormalised). A zero or non-finite
+            quaternion is no rotation: concrete, it raises `InputError`; traced, it becomes
+            NaN (`quaternion.normalize`), never the identity.
         velocity: (..., 3) world-frame velocity (m/s), default zero.
         accel_bias: (..., 3) m/s², default zero.
         gyro_bias: (..., 3) rad/s, default zero.
@@ -160,6 +215,8 @@ def make_state(
     Returns:
         The state, all fields broadcast to one batch shape and one float dtype.
     """
+    if not is_traced(quaternion_wb):
+        _check_quaternion_rows("make_state: quaternion_wb", np.asarray(quaternion_wb))
     p = as_float(position)
     q = quaternion.normalize(quaternion_wb)
     zeros = jnp.zeros_like(p)

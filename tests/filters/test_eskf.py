@@ -564,3 +564,28 @@ def test_make_inputs_slots_checks_entries():
         eskf.make_inputs(t, g, a, measurement_dim=3, slots=2, measurements={1: [None] * 3})
     with pytest.raises(ValueError, match="slots must be"):
         eskf.make_inputs(t, g, a, measurement_dim=3, slots=0)
+
+
+def test_initial_state_refuses_zero_nan_or_non_unit_quaternion():
+    from msjax.errors import InputError
+
+    sig = jnp.full(18, 1e-3)
+    for q in ([0.0, 0.0, 0.0, 0.0], [np.nan, 0.0, 0.0, 0.0], [2.0, 0.0, 0.0, 0.0]):
+        with pytest.raises(InputError, match="initial_state: nominal.quaternion"):
+            eskf.initial_state(TRUTH0._replace(quaternion=jnp.asarray(q)), sig)
+    with pytest.raises(InputError, match="nominal.position"):
+        eskf.initial_state(TRUTH0._replace(position=jnp.array([0.0, np.inf, 0.0])), sig)
+    with pytest.raises(InputError, match="sigmas"):
+        eskf.initial_state(TRUTH0, sig.at[3].set(-1.0))
+
+
+def test_traced_zero_quaternion_initial_state_is_flagged_on_every_step():
+    # Under jit nothing can raise: the quaternion becomes NaN and every step is skipped and
+    # flagged IMU_SKIPPED, rather than the filter running from a made-up identity attitude.
+    zero = TRUTH0._replace(quaternion=jnp.zeros(4))
+    fs0 = jax.jit(eskf.initial_state)(zero, jnp.full(18, 1e-3))
+    assert np.all(np.isnan(np.asarray(fs0.nominal.quaternion)))
+    r = jnp.broadcast_to(1e-4 * jnp.eye(6), (N, 6, 6))
+    out = RUN(ADIS, inputs_with(IDEAL.gyro, IDEAL.accel, true_poses(), r), fs0, OFF)
+    assert np.all(np.asarray(out.status) & eskf.IMU_SKIPPED)
+    assert not np.any(np.asarray(out.accepted))

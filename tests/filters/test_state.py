@@ -141,3 +141,31 @@ def test_bad_shapes_raise():
         state.boxminus(x._replace(quaternion=jnp.zeros(3)), x)
     with pytest.raises(ValueError, match="vector"):
         state.from_vector(jnp.zeros(18))
+
+
+def test_make_state_refuses_zero_or_nonfinite_quaternion():
+    from msjax.errors import InputError
+
+    for q in ([0.0, 0.0, 0.0, 0.0], [1.0, np.nan, 0.0, 0.0]):
+        with pytest.raises(InputError, match="quaternion_wb"):
+            state.make_state(np.zeros(3), q)
+    with pytest.raises(InputError, match=r"row 1"):
+        state.make_state(np.zeros((2, 3)), np.array([[1.0, 0, 0, 0], [0.0, 0, 0, 0]]))
+    # Any other nonzero quaternion is a rotation and is renormalised.
+    x = state.make_state(np.zeros(3), [2.0, 0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(x.quaternion), [1, 0, 0, 0])
+    # Traced: no exception, the NaN shows (never the identity).
+    traced = jax.jit(lambda q: state.make_state(jnp.zeros(3), q).quaternion)(jnp.zeros(4))
+    assert np.all(np.isnan(np.asarray(traced)))
+
+
+def test_check_nominal():
+    from msjax.errors import InputError
+
+    x = state.make_state(np.zeros(3), [1.0, 0.0, 0.0, 0.0])
+    assert state.check_nominal(x) is x
+    for bad in ([0.0, 0.0, 0.0, 0.0], [1.001, 0.0, 0.0, 0.0], [np.inf, 0.0, 0.0, 0.0]):
+        with pytest.raises(InputError, match="nominal.quaternion"):
+            state.check_nominal(x._replace(quaternion=jnp.asarray(bad)))
+    with pytest.raises(InputError, match="nominal.velocity"):
+        state.check_nominal(x._replace(velocity=jnp.array([np.nan, 0.0, 0.0])))
