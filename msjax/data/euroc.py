@@ -164,7 +164,7 @@ def read_groundtruth(path: PathLike, *, fields: tuple[str, ...] | None = None) -
 
 
 def _yaml_error(path: str, e: Exception) -> DataFormatError:
-    msg = str(e.__cause__ or e)
+    msg = " ".join(str(e.__cause__ or e).split())  # one line, as the command line prints it
     m = re.search(r"\((\d+)\):\s*(.*)", msg)
     if m:
         return error(path, int(m.group(1)), f"YAML parse error: {m.group(2).strip()}")
@@ -247,7 +247,7 @@ def _camera_info(path: str, fs) -> CameraInfo:
         if not (math.isfinite(rate) and rate > 0):
             raise error(path, None, "rate_hz must be a positive number")
     mnode = fs.getNode("modality")
-    modality = None if mnode.empty() else (mnode.string() if mnode.isString() else repr(mnode))
+    modality = None if mnode.empty() else (mnode.string() if mnode.isString() else "<not text>")
     if modality not in (None, "visible", "thermal"):
         raise error(path, None, f"modality must be visible or thermal, got {modality!r}")
     return CameraInfo(
