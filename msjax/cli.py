@@ -10,8 +10,11 @@ Commands that exist today (`msjax --help` lists them):
   every camera configuration on the embedded synthetic sequence (default `traj1-none-empty`,
   8 s at 640x480, rendered deterministically and cached), any grid sequence (`--sequence`) or an
   EuRoC folder (`--euroc`); prints one table and writes TUM trajectories, PNG plots and
-  `summary.json` to `./msjax-out/` (`--out`). Compiled programs are kept in the msjax cache
-  (`<cache>/jax`), so a second run compiles little.
+  `summary.json` to `./msjax-out/` (`--out`; its own earlier output there is replaced as a
+  whole, another folder needs `--overwrite`). A VO or EKF row that used no measurement says
+  `no measurements`; when no configuration measured anything the command exits with code 1.
+  Compiled programs are kept in the msjax cache (`<cache>/jax`), so a second run compiles
+  little.
 - `msjax train MODEL`: train one of the networks of thesis chapters 4-5 (`msjax.nets`) on
   rendered synthetic sequences, with checkpoints, `--resume` and a JSON summary.
 

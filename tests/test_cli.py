@@ -273,7 +273,15 @@ def test_run_writes_table_trajectories_plots_and_json(tmp_path, monkeypatch, cap
         assert set(by_method) == {"ins", "vo", "ekf"}
         for entry in by_method.values():
             assert {"ate", "rpe", "drift_percent", "status"} <= set(entry)
-            assert entry["status"] == "ok" and "rmse" in entry["ate"]
+            assert "rmse" in entry["ate"]
+        # A method that measured nothing says so (at 6 frames of 160x120 thermal, a thermal
+        # view can be too flat for any VO pair); the others are "ok".
+        measured = sum(slot["measured"] for slot in by_method["vo"]["counts"]["slots"])
+        used = sum(by_method["ekf"]["counts"]["used"])
+        assert by_method["ins"]["status"] == "ok"
+        assert by_method["vo"]["status"] == ("ok" if measured else "no measurements"), text
+        assert by_method["ekf"]["status"] == ("ok" if used else "no measurements"), text
+    assert summary["results"]["visible"]["vo"]["status"] == "ok", text
     names = {p.name for p in out.iterdir()}
     assert {"groundtruth.tum", "ins.tum", "visible_vo.tum", "union_ekf.tum", "top_view.png",
             "visible_top_view.png", "visible_errors.png", "summary.json"} <= names
