@@ -21,7 +21,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 from msjax.geometry import se3
 from msjax.geometry._utils import as_float, check_last_dims
 from msjax.geometry.camera import PinholeCamera, bearings, normalize_pixels, project
-from msjax.geometry.pnp import dlt_pnp, p3p, refine_gauss_newton
+from msjax.geometry.pnp import dlt_pnp, p3p, refine_gauss_newton, with_implicit_gradient
 
 _MIN_DEPTH = 1e-9
 _REFINE_ROUNDS = 2
@@ -200,6 +200,12 @@ def pnp_ransac(
     DLT pose on its inliers, and the better one is refined by Gauss-Newton on its inliers
     with the inlier set recomputed after each of two rounds. Wrap in `jax.vmap` (with
     `in_axes=(0, 0, 0, None, 0)`) for batches.
+
+    Derivatives: the search and the refinement's iterations carry none. The pose's derivative
+    with respect to `points_w`, `pixels` and `camera` is that of the least-squares optimum on
+    the set the last round fitted (`pnp.with_implicit_gradient`); it equals the derivative of
+    this whole function wherever the discrete choices (sample, inlier sets) are locally fixed
+    and the last round's `refine_steps` converged.
     """
     pw, px = as_float(points_w), as_float(pixels)
     dtype = jnp.result_type(pw, px)
@@ -282,13 +288,20 @@ def pnp_ransac(
     # Refine on the inliers and re-select them, twice: the first pass often gains inliers that
     # a noisy minimal-sample pose had missed (as in LO-RANSAC, Chum et al. 2003).
     def lo_round(_, carry):
-        pose, inl = carry
-        pose = refine_gauss_newton(pose, pw, px, camera, inl, num_steps=refine_steps)
-        inl = _score(pose.rotation[None], pose.translation[None], pw, px, camera, m, thr2)[0][0]
-        return pose, inl
+        pose, inl, _ = carry
+        fitted = inl
+        pose = refine_gauss_newton(pose, pw_s, px_s, cam_s, fitted, num_steps=refine_steps)
+        inl = _score(pose.rotation[None], pose.translation[None], pw_s, px_s, cam_s, m, thr2)[0][0]
+        return pose, inl, fitted
 
-    # A loop rather than two inlined rounds: one copy of the refinement to compile.
-    refined, inl = jax.lax.fori_loop(0, _REFINE_ROUNDS, lo_round, (chosen, chosen_inl))
+    # A loop rather than two inlined rounds: one copy of the refinement to compile. The
+    # iterations carry no gradient; the derivative is attached afterwards, as that of the
+    # least-squares optimum on the set the last round fitted (implicit function theorem), so
+    # it does not depend on how many steps found the optimum.
+    refined, inl, fitted = jax.lax.fori_loop(
+        0, _REFINE_ROUNDS, lo_round, jax.lax.stop_gradient((chosen, chosen_inl, chosen_inl))
+    )
+    refined = with_implicit_gradient(refined, pw, px, camera, fitted)
 
     count = jnp.sum(inl)
     # Enumeration members are typed as their message strings; they are items at runtime.

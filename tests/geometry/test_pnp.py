@@ -14,7 +14,13 @@ from scipy.spatial.transform import Rotation
 
 from msjax.geometry import se3
 from msjax.geometry.camera import PinholeCamera, normalize_pixels
-from msjax.geometry.pnp import P3PSolutions, dlt_pnp, p3p, refine_gauss_newton
+from msjax.geometry.pnp import (
+    P3PSolutions,
+    dlt_pnp,
+    p3p,
+    refine_gauss_newton,
+    with_implicit_gradient,
+)
 
 CAM = PinholeCamera(500.0, 500.0, 320.0, 240.0)
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
@@ -298,3 +304,54 @@ def test_refine_converges_and_never_worsens(rng):
         front0 = (pw[i] @ r0.T + t0)[:, 2] > 0
         front1 = (pw[i] @ r1.T + t1)[:, 2] > 0
         assert front1.sum() >= front0.sum()
+
+
+def test_refine_converges_to_rounding_not_to_sqrt_eps(rng):
+    # Noisy (1 px) problems: the cost is flat to rounding within ~1e-8 relative of the optimum,
+    # so a refinement that keeps only cost-decreasing steps stalls there (it did, at ~1e-10 m,
+    # at a point that depends on the processor's rounding). Steps below sqrt(eps) are kept, so
+    # eight more steps from the result move it by rounding only: 1e-13 m is ~500 eps at the
+    # poses' ~2 m scale, and the old stall point (1e-10 m) fails it.
+    pw, px, _, _ = _pnp_problems(rng, 6, 50, noise_px=1.0)
+    mask = np.ones((6, 50), bool)
+    init, _ = _dlt(pw, normalize_pixels(CAM, px), mask)
+    pose = _refine(init, pw, px, CAM, mask)
+    again = _refine(pose, pw, px, CAM, mask)
+    np.testing.assert_allclose(np.asarray(again.translation), np.asarray(pose.translation),
+                               rtol=0, atol=1e-13)  # fmt: skip
+    np.testing.assert_allclose(np.asarray(again.rotation), np.asarray(pose.rotation),
+                               rtol=0, atol=1e-13)  # fmt: skip
+
+
+def test_implicit_gradient_is_the_derivative_of_the_optimum(rng):
+    # The refined pose's derivative w.r.t. pixels and points is -H⁻¹ ∂²c/∂ξ∂θ at the optimum,
+    # whatever iterations found it: compared with central differences of the converged
+    # refinement (8 steps from DLT, to rounding as the test above shows). With the optimum
+    # known to ~1e-15 m, a step of 1e-4 (px or m) adds rounding ~1e-11 and truncation ~1e-8
+    # relative, so 1e-6 relative is a margin of 100 over both, while the unrolled iterations'
+    # own derivative (or a GN Hessian in place of the exact one) would be off by ~1e-3.
+    pw, px, _, _ = _pnp_problems(rng, 1, 30, noise_px=1.0)
+    pw, px = pw[0], px[0]
+    mask = np.ones(30, bool)
+    mask[:5] = False  # not fitted: zero derivative
+
+    def solve(pw_, px_):
+        init, _ = dlt_pnp(pw_, normalize_pixels(CAM, px_), mask)
+        init = jax.lax.stop_gradient(init)
+        pose = refine_gauss_newton(init, pw_, px_, CAM, mask, num_steps=8)
+        return with_implicit_gradient(pose, pw_, px_, CAM, mask).translation
+
+    jac_pw, jac_px = jax.jit(jax.jacrev(solve, argnums=(0, 1)))(pw, px)
+    jac_px, jac_pw = np.asarray(jac_px), np.asarray(jac_pw)
+    f = jax.jit(solve)
+    np.testing.assert_array_equal(jac_px[:, :5], 0.0)
+    np.testing.assert_array_equal(jac_pw[:, :5], 0.0)
+    eps = 1e-4
+    for which, jac, base in ((1, jac_px, px), (0, jac_pw, pw)):
+        for i, c in [(7, 0), (19, 1), (29, 1)]:
+            d = np.zeros_like(base)
+            d[i, c] = eps
+            args_p = (pw + d, px) if which == 0 else (pw, px + d)
+            args_m = (pw - d, px) if which == 0 else (pw, px - d)
+            fd = (np.asarray(f(*args_p)) - np.asarray(f(*args_m))) / (2 * eps)
+            np.testing.assert_allclose(jac[:, i, c], fd, rtol=1e-6, atol=1e-12)

@@ -250,9 +250,15 @@ def test_float32_acceptance():
 
 
 def test_gradient_flows_through_the_refinement_not_the_search():
-    # The hypothesis search is discrete (a while loop under stop_gradient); the pose's
-    # derivative w.r.t. the pixels is that of the DLT and Gauss-Newton steps on the (locally
-    # fixed) inlier set, which central differences of the whole function reproduce.
+    # The hypothesis search and the refinement's iterations are discrete or carry no gradient;
+    # the pose's derivative w.r.t. the pixels is that of the least-squares optimum on the
+    # (locally fixed) inlier set (implicit function theorem). It is the derivative of the whole
+    # function where that optimum is what the function returns: its refinement converges to
+    # rounding (tests/geometry/test_pnp.py, test_refine_converges_to_rounding_not_to_sqrt_eps),
+    # so central differences at 1e-5 px see rounding ~1e-15 m / 1e-5 = 1e-10 m/px and truncation
+    # ~(1e-5)² relative, against derivatives of ~1e-3 m/px: 1e-5 relative is a margin of ~100.
+    # (Before the refinement kept its sub-sqrt(eps) steps it stalled at ~1e-10 m, a point set by
+    # the processor's rounding, and this comparison was off by up to 0.3 %.)
     pw, px, *_ = _problems(5, outlier_ratio=0.2, noise_px=0.5)
     pw, px = pw[0, :60], px[0, :60]
     mask = np.ones(60, bool)
@@ -262,13 +268,15 @@ def test_gradient_flows_through_the_refinement_not_the_search():
 
     jac = np.asarray(jax.jit(jax.jacrev(f))(jnp.asarray(px)))  # (3, 60, 2)
     assert np.all(np.isfinite(jac)) and np.abs(jac).max() > 0
+    # Outliers (the first 40 of these 60 points) are not fitted: exactly zero derivative.
+    inliers = np.asarray(jax.jit(lambda p: pnp_ransac(
+        jax.random.key(0), pw, p, CAM, mask, num_hypotheses=64).inliers)(px))  # fmt: skip
+    assert inliers[40:].sum() >= 15 and not inliers[:40].any()
+    np.testing.assert_array_equal(jac[:, :40], 0.0)
     f_jit = jax.jit(f)
-    # Central differences at 1e-5 px: truncation ~eps² and rounding ~1e-16 / eps ~ 1e-11 of
-    # the derivative, so 1e-4 relative leaves a wide margin while a wrong or zero gradient
-    # (as through the old, un-stopped search: NaN) fails.
     eps = 1e-5
-    for i, c in [(30, 0), (45, 1), (59, 0)]:
+    for i, c in [(30, 0), (45, 1), (50, 1), (59, 0)]:
         d = np.zeros_like(px)
         d[i, c] = eps
         fd = (np.asarray(f_jit(px + d)) - np.asarray(f_jit(px - d))) / (2 * eps)
-        np.testing.assert_allclose(jac[:, i, c], fd, rtol=1e-4, atol=1e-9)
+        np.testing.assert_allclose(jac[:, i, c], fd, rtol=1e-5, atol=1e-10)
