@@ -5,6 +5,7 @@ import jax
 import numpy as np
 import pytest
 
+from msjax import files
 from msjax.data import synthetic
 from msjax.data import trajectories as trj
 from msjax.geometry import quaternion, se3, so3
@@ -151,11 +152,15 @@ def test_cache_is_bit_exact_and_used(tmp_path, monkeypatch, default_pairs):
     assert len(builds) == 3 and len(list((tmp_path / "nets").glob("*.npz"))) == 2
     for path in (tmp_path / "nets").glob("*.npz"):
         path.write_bytes(b"not an npz")
-    with pytest.raises(OSError, match="corrupt pairs cache"):
+    # A corrupt entry is reported once, deleted and rebuilt (never an error on every later run).
+    with pytest.warns(files.CacheWarning, match="corrupt cache entry"):
         data.pairs([NAME])
+    assert len(builds) == 4
+    data.pairs([NAME])  # the rebuilt entry is served
+    assert len(builds) == 4
     monkeypatch.setenv("MSJAX_CACHE", "off")
     data.pairs([NAME])
-    assert len(builds) == 4
+    assert len(builds) == 5
 
 
 def test_bad_arguments():
