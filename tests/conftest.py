@@ -35,10 +35,31 @@ def data_dir() -> pathlib.Path | None:
     return None
 
 
+REQUIRE_DATA = os.environ.get("MSJAX_REQUIRE_DATA", "") not in ("", "0")
+"""Under `MSJAX_REQUIRE_DATA=1` (as `.ci/run` sets it) missing real data fails, not skips."""
+
+
+def missing_data(what: str = "real data") -> None:
+    """Skip the calling test for missing real data, or fail it under `MSJAX_REQUIRE_DATA=1`."""
+    message = f"{what} not found: set $MSJAX_DATA or place it at ../shared/data"
+    if REQUIRE_DATA:
+        pytest.fail(f"{message} (MSJAX_REQUIRE_DATA=1: real-data tests must run)")
+    pytest.skip(message)
+
+
+def pytest_sessionstart(session):
+    if REQUIRE_DATA and data_dir() is None:
+        raise pytest.UsageError(
+            "MSJAX_REQUIRE_DATA=1 but no real data: set $MSJAX_DATA or place it at ../shared/data"
+        )
+
+
 @pytest.fixture
 def shared_data() -> pathlib.Path:
-    """Path of the real-data folder; skips the test with a reason when it is absent."""
+    """Path of the real-data folder; skips the test with a reason when it is absent (fails
+    under `MSJAX_REQUIRE_DATA=1`)."""
     path = data_dir()
     if path is None:
-        pytest.skip("real data not found: set $MSJAX_DATA or place it at ../shared/data")
+        missing_data()
+    assert path is not None
     return path

@@ -20,21 +20,21 @@ _spec.loader.exec_module(rd)
 
 @pytest.fixture(scope="module")
 def euroc_data():
-    from tests.conftest import data_dir
+    from tests.conftest import data_dir, missing_data
 
     root = data_dir()
     if root is None or not (root / rd.EUROC).is_dir():
-        pytest.skip("real data not found: set $MSJAX_DATA or place it at ../shared/data")
+        missing_data(rd.EUROC)
     return rd.euroc_load(root / rd.EUROC)
 
 
 @pytest.fixture(scope="module")
 def kitti_data():
-    from tests.conftest import data_dir
+    from tests.conftest import data_dir, missing_data
 
     root = data_dir()
     if root is None or not (root / rd.KITTI).is_dir():
-        pytest.skip("real data not found: set $MSJAX_DATA or place it at ../shared/data")
+        missing_data(rd.KITTI)
     return rd.kitti_load(root / rd.KITTI)
 
 
