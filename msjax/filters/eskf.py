@@ -35,6 +35,7 @@ from typing import Any, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
@@ -386,8 +387,14 @@ def initial_state(
     s = jnp.asarray(sigmas)
     if s.shape != (ERROR_DIM,):
         raise ValueError(f"sigmas must have shape ({ERROR_DIM},), got {tuple(s.shape)}")
-    if not is_traced(s) and not bool(jnp.all(jnp.isfinite(s) & (s >= 0))):
-        raise InputError(f"initial_state: sigmas must be finite and >= 0, got {s.tolist()}")
+    # Checked with numpy on the caller's concrete values: under jit even an operation on
+    # constants is staged out, and `bool` of its result would raise.
+    if not is_traced(sigmas):
+        concrete = np.asarray(sigmas, dtype=np.float64)
+        if not np.all(np.isfinite(concrete) & (concrete >= 0)):
+            raise InputError(
+                f"initial_state: sigmas must be finite and >= 0, got {concrete.tolist()}"
+            )
     dtype = jnp.result_type(nominal.position, s)
     nominal = NominalState(*(jnp.asarray(f, dtype) for f in nominal))
     p = jnp.zeros((DIM, DIM), dtype).at[:ERROR_DIM, :ERROR_DIM].set(jnp.diag(s.astype(dtype) ** 2))

@@ -579,6 +579,19 @@ def test_initial_state_refuses_zero_nan_or_non_unit_quaternion():
         eskf.initial_state(TRUTH0, sig.at[3].set(-1.0))
 
 
+def test_initial_state_under_jit_with_constants_closed_over():
+    # Concrete sigmas (or a concrete nominal state) closed over by a jitted function are
+    # checked with numpy; an operation on them under jit is staged out and could not be bool'd.
+    sig = np.full(18, 1e-3)
+    a = jax.jit(lambda q: eskf.initial_state(TRUTH0._replace(quaternion=q), sig))(TRUTH0.quaternion)
+    b = jax.jit(lambda s: eskf.initial_state(TRUTH0, s))(jnp.asarray(sig))
+    np.testing.assert_array_equal(np.asarray(a.covariance), np.asarray(b.covariance))
+    with pytest.raises(ValueError, match="sigmas"):  # InputError is a ValueError
+        jax.jit(lambda q: eskf.initial_state(TRUTH0._replace(quaternion=q), -sig))(
+            TRUTH0.quaternion
+        )
+
+
 def test_traced_zero_quaternion_initial_state_is_flagged_on_every_step():
     # Under jit nothing can raise: the quaternion becomes NaN and every step is skipped and
     # flagged IMU_SKIPPED, rather than the filter running from a made-up identity attitude.
