@@ -458,12 +458,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_run)
 
-    from msjax import montecarlo
+    from msjax import montecarlo_command
     from msjax.eval import command as eval_command
     from msjax.nets import command as train_command
 
     eval_command.add_parser(sub)
-    montecarlo.add_parser(sub)
+    montecarlo_command.add_parser(sub)
     train_command.add_parser(sub)
     return parser
 

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from msjax import faults, montecarlo
+from msjax import faults, montecarlo, montecarlo_command
 from msjax.data import trajectories
 from msjax.errors import InputError
 from msjax.filters import eskf, imu, measurements
@@ -22,7 +22,7 @@ SEED = 3
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="msjax")
-    montecarlo.add_parser(parser.add_subparsers(dest="command"))
+    montecarlo_command.add_parser(parser.add_subparsers(dest="command"))
     return parser
 
 

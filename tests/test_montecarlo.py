@@ -11,7 +11,8 @@ import jax
 import numpy as np
 import pytest
 
-from msjax import montecarlo
+from msjax import files, montecarlo, montecarlo_command
+from msjax.errors import InputError
 
 # Short runs (brief: 10 s at 100 Hz IMU, 10 Hz VO) keep the 200-run study in one vmapped call.
 SETTINGS = {"seconds": 10.0, "imu_rate": 100.0, "vo_rate": 10.0}
@@ -19,7 +20,7 @@ SETTINGS = {"seconds": 10.0, "imu_rate": 100.0, "vo_rate": 10.0}
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="msjax")
-    montecarlo.add_parser(parser.add_subparsers(dest="command"))
+    montecarlo_command.add_parser(parser.add_subparsers(dest="command"))
     return parser
 
 
@@ -32,6 +33,9 @@ def relative_report(tmp_path_factory):
         "--seed", "0", "--json", str(out / "mc.json"), "--plot", str(out / "mc"), "--quiet",
     ])  # fmt: skip
     assert args.func(args) == 0
+    # Its own outputs are msjax's: a second run into the same names replaces them unasked.
+    outputs = [out / "mc.json", *montecarlo_command.plot_paths(out / "mc")]
+    assert all(files.is_own_file(p) for p in outputs)
     return json.loads((out / "mc.json").read_text()), out
 
 
@@ -116,14 +120,20 @@ def test_bad_arguments_raise(kwargs, match):
 
 
 def test_command_bad_arguments_exit_with_message(tmp_path):
+    # Files the user owns are refused as outputs before any work (no --overwrite).
+    (tmp_path / "notes.json").write_text("{}")
+    (tmp_path / "mine_nees.png").write_bytes(b"a user's picture")
     parser = _parser()
     for argv, match in (
         (["--runs", "0"], "--runs must be >= 1"),
         (["--mode", "chained"], "mode must be one of"),
         (["--json", str(tmp_path / "missing" / "x.json")], "does not exist"),
+        (["--json", str(tmp_path)], "is a folder"),
+        (["--json", str(tmp_path / "notes.json")], "pass --overwrite"),
+        (["--plot", str(tmp_path / "mine")], "pass --overwrite"),
     ):
         args = parser.parse_args(["montecarlo", *argv, "--quiet"])
-        with pytest.raises(SystemExit, match=match):
+        with pytest.raises(InputError, match=match):
             args.func(args)
 
 

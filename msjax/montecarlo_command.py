@@ -1,0 +1,193 @@
+"""`msjax montecarlo`: the command line of the Monte-Carlo studies (`msjax.montecarlo`).
+
+The drift and consistency study prints ANEES with its band, the final position error and the
+time per run, and writes JSON (`--json`) and PNG plots (`--plot`); `--faults` runs the fault
+study (`msjax.faults`) and prints one row per fault class. Outputs are checked before any work
+and written atomically; a file msjax did not write is replaced only with `--overwrite`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pathlib
+from typing import Any
+
+import jax
+import numpy as np
+
+from msjax import faults as fault_injection
+from msjax import files
+from msjax.errors import InputError
+from msjax.montecarlo import StudyResult, study
+
+
+def plot_paths(path: str | pathlib.Path) -> list[pathlib.Path]:
+    """The three PNGs `write_plots` writes for `path` (a file stem, a `.png` name or a folder):
+    `<stem>_distance.png`, `<stem>_time.png`, `<stem>_nees.png` (in a folder: `montecarlo_*`)."""
+    base = pathlib.Path(path)
+    if base.is_dir() or str(path).endswith(("/", "\\")):
+        base = base / "montecarlo"
+    elif base.suffix.lower() == ".png":
+        base = base.with_suffix("")
+    return [pathlib.Path(f"{base}_{kind}.png") for kind in ("distance", "time", "nees")]
+
+
+def write_plots(result: StudyResult, path: str | pathlib.Path) -> list[pathlib.Path]:
+    """PNG figures of a study: drift vs time and vs distance (mean ± std), ANEES with its band.
+
+    `path` is a file stem or a folder (`plot_paths` names the three files). Each is written
+    atomically and marked as msjax's (`msjax.files.mark_png`). Returns the written paths.
+    """
+    from msjax.eval import plots
+
+    if str(path).endswith(("/", "\\")):
+        pathlib.Path(path).mkdir(parents=True, exist_ok=True)
+    written = plot_paths(path)
+    if not written[0].parent.is_dir():
+        raise FileNotFoundError(f"msjax montecarlo: plot folder {written[0].parent} does not exist")
+    mean, std = result.position_error_mean, result.position_error_std
+    curves = {"mean": mean, "mean + std": mean + std, "mean - std": np.maximum(mean - std, 0.0)}
+    # Against time: the same drift plot with time on the x axis (heading in degrees beside).
+    heading = np.degrees(result.heading_error_mean)
+    figures: list[tuple[Any, tuple]] = [
+        (plots.plot_drift, (result.distance, curves)),
+        (plots.plot_drift, (result.times, {**curves, "heading mean (deg)": heading})),
+        (plots.plot_nees, (result.times, result.anees_series, result.anees_band)),
+    ]
+    for target, (plot, args) in zip(written, figures, strict=True):
+        with files.atomic_path(target) as tmp:
+            plot(*args, tmp)
+            tmp.write_bytes(files.mark_png(tmp.read_bytes(), "montecarlo"))
+    return written
+
+
+def _json_text(report: dict) -> str:
+    return json.dumps(files.mark_json(report, "montecarlo"), indent=2) + "\n"
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the `montecarlo` command to an argparse subparsers object; returns its parser."""
+    p = subparsers.add_parser(
+        "montecarlo",
+        help="Monte-Carlo drift and consistency study of the ESKF on simulated IMU + VO",
+        description="Runs N seeded ESKF runs (simulated IMU and VO on a synthetic grid "
+        "sequence's trajectory, nothing rendered) in one vmap per chunk, sharded over all "
+        "devices, and reports drift statistics and the ANEES of the pose error with its band.",
+    )
+    p.add_argument("--runs", type=int, default=200, help="number of runs (200)")
+    p.add_argument("--sequence", default="traj1-none-empty", help="grid sequence name")
+    p.add_argument("--seconds", type=float, default=30.0, help="duration per run, s (30)")
+    p.add_argument("--rate", type=float, default=200.0, help="IMU rate, Hz (200)")
+    p.add_argument("--vo-rate", type=float, default=10.0, help="VO frame rate, Hz (10)")
+    p.add_argument("--mode", default="relative", help="relative (cloning) or absolute")
+    p.add_argument("--seed", type=int, default=0, help="random seed (0)")
+    p.add_argument("--chunk", type=int, default=256, help="runs per jitted call (256)")
+    p.add_argument("--json", default=None, help="write the statistics as JSON to this path")
+    p.add_argument("--plot", default=None, help="write PNGs to this stem or folder")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace --json/--plot files that msjax did not write")  # fmt: skip
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_fault_arguments(p)
+    p.set_defaults(func=run_command)
+    return p
+
+
+def _add_fault_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--faults", action="store_true",
+                   help="fault-injection study: runs split over the fault classes, one table row "
+                   "each (relative mode)")  # fmt: skip
+    names = ",".join(fault_injection.CLASSES)
+    p.add_argument("--fault-classes", default=names,
+                   help=f"comma-separated fault classes (all: {names})")  # fmt: skip
+
+
+def _faults_command(args: argparse.Namespace) -> int:
+    """`msjax montecarlo --faults`: the fault study's table, and its JSON with `--json`."""
+    if args.plot is not None:
+        raise InputError("msjax montecarlo: --plot is not available with --faults")
+    classes = tuple(c.strip() for c in str(args.fault_classes).split(",") if c.strip())
+    options = fault_injection.FaultOptions(classes=classes)
+    try:
+        result = study(jax.random.key(args.seed), num_runs=args.runs, sequence=args.sequence,
+                       seconds=args.seconds, imu_rate=args.rate, vo_rate=args.vo_rate,
+                       mode=args.mode, chunk_size=args.chunk, progress=not args.quiet,
+                       faults=options)  # fmt: skip
+    except InputError:
+        raise
+    except ValueError as err:
+        raise InputError(f"msjax montecarlo: {err}") from None
+    assert isinstance(result, fault_injection.FaultStudyResult)
+    print(f"{args.runs} runs over {len(classes)} fault classes, {args.sequence}, "
+          f"{args.seconds:g} s at {args.rate:g} Hz IMU / {args.vo_rate:g} Hz VO")  # fmt: skip
+    print(result.table())
+    print(f"  {result.total_seconds:.1f} s for the runs, compile {result.compile_seconds:.1f} s; "
+          f"divergence: {result.config['divergence']}")  # fmt: skip
+    if args.json is not None:
+        files.atomic_write(args.json, _json_text(result.to_json()))
+        print(f"  wrote {args.json}")
+    return 0
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """Run `msjax montecarlo` from parsed arguments; prints a summary; returns 0."""
+    if args.runs < 1:
+        raise InputError(f"msjax montecarlo: --runs must be >= 1, got {args.runs}")
+    if args.chunk < 1:
+        raise InputError(f"msjax montecarlo: --chunk must be >= 1, got {args.chunk}")
+    if args.seed < 0:
+        raise InputError(f"msjax montecarlo: --seed must be >= 0, got {args.seed}")
+    # Non-finite or absurd numbers are refused here, before any compilation (one line, exit 2
+    # through `msjax.cli.main`); the study's own checks cover their consistency.
+    for option, value, most in (("--seconds", args.seconds, 3600.0),
+                                ("--rate", args.rate, 100_000.0),
+                                ("--vo-rate", args.vo_rate, 1000.0)):  # fmt: skip
+        if not (math.isfinite(value) and 0.0 < value <= most):
+            raise InputError(f"msjax montecarlo: {option} must be in (0, {most:g}], got {value}")
+    if args.json is not None and not pathlib.Path(args.json).parent.is_dir():
+        raise InputError(f"msjax montecarlo: folder of --json {args.json} does not exist")
+    if args.json is not None:
+        files.check_output_file(args.json, what="--json", overwrite=args.overwrite)
+    plot = None if args.plot is None else pathlib.Path(args.plot)
+    if plot is not None and not (plot.is_dir() or str(args.plot).endswith(("/", "\\"))
+                                 or plot.parent.is_dir()):  # fmt: skip
+        raise InputError(f"msjax montecarlo: folder of --plot {args.plot} does not exist")
+    if plot is not None and not getattr(args, "faults", False):
+        for path in plot_paths(args.plot):
+            files.check_output_file(path, what="--plot", overwrite=args.overwrite)
+    if getattr(args, "faults", False):
+        return _faults_command(args)
+    try:
+        result = study(
+            jax.random.key(args.seed),
+            num_runs=args.runs,
+            sequence=args.sequence,
+            seconds=args.seconds,
+            imu_rate=args.rate,
+            vo_rate=args.vo_rate,
+            mode=args.mode,
+            chunk_size=args.chunk,
+            progress=not args.quiet,
+        )
+    except ValueError as err:
+        raise InputError(f"msjax montecarlo: {err}") from None
+    assert isinstance(result, StudyResult)  # no faults: the drift study
+    report = result.to_json()
+    lo, hi = result.anees_band
+    print(f"{result.config['runs']} runs, {args.mode} mode, {args.sequence}, "
+          f"{args.seconds:g} s at {args.rate:g} Hz IMU / {args.vo_rate:g} Hz VO")  # fmt: skip
+    print(f"  ANEES (6-dof pose) {result.anees:.3f}, 95% band [{lo:.3f}, {hi:.3f}], "
+          f"{100 * result.fraction_inside_band:.1f}% of steps inside")  # fmt: skip
+    m, s = result.final_position_error
+    print(f"  final position error {m:.4f} ± {s:.4f} m after {result.distance[-1]:.2f} m; "
+          f"heading {math.degrees(result.heading_error_mean[-1]):.3f} deg")  # fmt: skip
+    ms = 1e3 * result.seconds_per_run
+    print(f"  {ms:.2f} ms per run, compile {result.compile_seconds:.1f} s")
+    if args.json is not None:
+        files.atomic_write(args.json, _json_text(report))
+        print(f"  wrote {args.json}")
+    if args.plot is not None:
+        for path in write_plots(result, args.plot):
+            print(f"  wrote {path}")
+    return 0
