@@ -30,10 +30,13 @@ refuses a non-empty folder it did not write unless `--overwrite`.
 """
 
 import argparse
+import glob
 import json
 import math
 import os
+import pathlib
 import platform
+import re
 import sys
 import traceback
 import warnings
@@ -476,8 +479,42 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(text.split())
 
 
+_JAX_CACHE_ERROR = re.compile(r"Error reading persistent compilation cache entry for '([^']+)'")
+
+
+def drop_corrupt_compiled(message: object, folder: str | os.PathLike | None) -> str | None:
+    """Delete the compiled-program cache entries a JAX read warning names; returns the name.
+
+    JAX warns on an unreadable entry of its persistent cache, recompiles, and keeps the bad file,
+    so every later run would warn again. The entries of that program's name in `folder` (msjax's
+    `<cache>/jax`) are removed, so this run writes a good one. None if `message` is no such warning.
+    """
+    match = _JAX_CACHE_ERROR.search(str(message))
+    if match is None or folder is None:
+        return None
+    for entry in pathlib.Path(folder).glob(f"{glob.escape(match[1])}-*"):
+        entry.unlink(missing_ok=True)
+    return match[1]
+
+
+def _own_compile_cache() -> str | None:
+    """The compiled-program folder if it is msjax's own (`<cache>/jax`), else None."""
+    import jax
+
+    from msjax.data import synthetic
+
+    root = synthetic.cache_root()
+    folder = getattr(jax.config, "jax_compilation_cache_dir", None)
+    if root is None or folder is None or pathlib.Path(folder) != root / "jax":
+        return None
+    return str(folder)
+
+
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     # One line per warning (a corrupt cache entry, ...), not Python's two-line format.
+    name = drop_corrupt_compiled(message, _own_compile_cache())
+    if name is not None:
+        message = f"corrupt compiled-program cache entry {name!r} removed; it is compiled anew"
     print(f"msjax: warning: {' '.join(str(message).split())}", file=sys.stderr)
 
 
