@@ -219,7 +219,7 @@ def check_increasing(
         raise error(
             path,
             int(lines[i]),
-            f"{kind} {what}: {t[i]!r} after {t[i - 1]!r} (line {int(lines[i - 1])}); "
+            f"{kind} {what}: {t[i].item()!r} after {t[i - 1].item()!r} (line {int(lines[i - 1])}); "
             "strictly increasing times are required",
         )
 

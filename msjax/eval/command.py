@@ -29,6 +29,9 @@ from msjax.errors import InputError
 from msjax.eval import association, metrics
 
 FORMATS = ("tum", "kitti", "euroc")
+MAX_DELTA_FRAMES = 1e9
+"""Largest `--delta` in frames (a larger one has no pair in any file, and would print as a
+300-digit integer)."""
 
 
 def _infer_format(path: str) -> str:
@@ -46,16 +49,22 @@ def read_trajectory(path: str, fmt: str) -> Trajectory:
 
         # Some estimators log a pose twice at one stamp (evo's V102.txt fixture); a Trajectory's
         # times are strictly increasing, so the first such pose is kept.
-        return tum.read_tum(path, duplicates="keep_first")
-    if fmt == "kitti":
+        traj = tum.read_tum(path, duplicates="keep_first")
+    elif fmt == "kitti":
         from msjax.data import kitti
 
-        return kitti.read_poses(path, times=None)
-    if fmt == "euroc":
+        traj = kitti.read_poses(path, times=None)
+    elif fmt == "euroc":
         from msjax.data import euroc
 
-        return euroc.read_groundtruth(path).trajectory
-    raise InputError(f"unknown trajectory format {fmt!r} (expected one of {FORMATS})")
+        traj = euroc.read_groundtruth(path).trajectory
+    else:
+        raise InputError(f"unknown trajectory format {fmt!r} (expected one of {FORMATS})")
+    if traj.num_poses == 0:
+        # A file of comments (or nothing) is readable but holds no trajectory; said here,
+        # naming the file, rather than later as an anonymous association failure.
+        raise InputError(f"{path}: no poses (empty, or only comments) in {fmt} format")
+    return traj
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -189,6 +198,9 @@ def _check_arguments(args: argparse.Namespace) -> None:
                              f"got {value}")  # fmt: skip
     if args.delta is not None and args.unit == "frames" and args.delta != int(args.delta):
         raise InputError(f"--delta must be an integer number of frames, got {args.delta}")
+    if args.delta is not None and args.unit == "frames" and args.delta > MAX_DELTA_FRAMES:
+        raise InputError(f"--delta must be at most {MAX_DELTA_FRAMES:g} frames, "
+                         f"got {args.delta:g}")  # fmt: skip
     inputs = (args.ref, args.est)
     for option in ("json", "plot"):
         path = getattr(args, option)
@@ -211,9 +223,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         res = evaluate(ref, est, args, by_index="kitti" in (ref_fmt, est_fmt))
     except ValueError as exc:
-        if isinstance(exc, InputError):
-            raise
-        # The metrics' own checks (e.g. no RPE pair at this --delta) are about these inputs.
+        # Every failure here (too few pairs, no overlapping stamps, no RPE pair at this
+        # --delta, the metrics' own checks) is about these two inputs: the message names them.
         raise InputError(f"{args.est} against {args.ref}: {exc}") from exc
     aligned, ref_used, errors = res.pop("_aligned"), res.pop("_ref"), res.pop("_errors")
     print(_table(res))

@@ -40,6 +40,16 @@ def test_non_monotonic_times(tmp_path, times, kind):
         check_increasing(path, table.values[:, 0], table.lines)
 
 
+@pytest.mark.parametrize("dtype", [np.int64, np.float64])
+def test_non_monotonic_message_shows_plain_numbers(tmp_path, dtype):
+    # The message shows the values as a user wrote them, not numpy reprs (`np.int64(5)`).
+    times = np.array([1403715273262142976, 1403715273262142000], dtype)
+    with pytest.raises(DataFormatError) as info:
+        check_increasing(tmp_path / "t.csv", times, np.array([2, 3]))
+    message = str(info.value)
+    assert "np." not in message and f"{times[1].item()!r} after {times[0].item()!r}" in message
+
+
 def test_comments_blank_lines_gzip_and_exact_values(tmp_path):
     text = "# header\n\n1403715273262142976, 0.1 ,-2.5e-3\n  # indented comment\n7,1e300,3\n"
     path = tmp_path / "t.csv.gz"

@@ -102,3 +102,54 @@ def test_eval_outputs_never_overwrite_inputs_or_foreign_files(shared_data, tmp_p
     assert _run([gt, est, "--json", str(foreign), "--plot", str(png)]) == 0
     assert json.loads(foreign.read_text())["msjax"]["command"] == "eval"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["res.json", "res.png"]
+
+
+def _tum(path, n, *, step=0.1):
+    """A small TUM file of `n` poses on a curve (enough for an SE(3) alignment)."""
+    rows = [f"{i * step:.3f} {np.cos(i):.6f} {np.sin(i):.6f} {0.1 * i:.6f} 0 0 0 1\n"
+            for i in range(n)]  # fmt: skip
+    path.write_text("# t x y z qx qy qz qw\n" + "".join(rows))
+    return str(path)
+
+
+@pytest.mark.parametrize("fmt", ["tum", "kitti", "euroc"])
+@pytest.mark.parametrize("text", ["", "# only a comment\n"])
+def test_eval_empty_file_is_named(tmp_path, capsys, fmt, text):
+    # An empty (or comment-only) file is bad input naming that file, in every format: not an
+    # anonymous association failure ("empty trajectory (reference 10, estimate 0 poses)").
+    ref = _tum(tmp_path / "ref.txt", 10)
+    if fmt == "kitti":
+        ref_path = tmp_path / "ref.kitti"
+        ref_path.write_text("".join(f"1 0 0 {i} 0 1 0 0 0 0 1 0\n" for i in range(10)))
+        ref = str(ref_path)
+    empty = tmp_path / ("empty.csv" if fmt == "euroc" else "empty.txt")
+    empty.write_text(text)
+    argv = [ref, str(empty), "--est-format", fmt]
+    if fmt == "kitti":
+        argv += ["--ref-format", "kitti"]
+    assert _run(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{empty}: no poses" in err
+
+
+@pytest.mark.parametrize(
+    ("argv", "fragment"),
+    [
+        ([], "se3 alignment needs >= 3 pairs"),  # a one-pose estimate
+        (["--offset", "1e308"], "no matching timestamps"),
+        (["--align", "none", "--delta", "1000", "--unit", "m"], "produced no pose pair"),
+    ],
+)
+def test_eval_failures_name_both_files(tmp_path, capsys, argv, fragment):
+    ref = _tum(tmp_path / "ref.txt", 10)
+    est = _tum(tmp_path / "est.txt", 1 if not argv else 10)
+    assert _run([ref, est, *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{est} against {ref}: " in err and fragment in err
+
+
+def test_eval_huge_frame_delta_refused_before_reading(tmp_path, capsys):
+    # Checked before any file is read (the files do not exist); no 300-digit integer printed.
+    assert _run([str(tmp_path / "a"), str(tmp_path / "b"), "--delta", "1e308"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--delta must be at most 1e+09 frames, got 1e+308" in err
