@@ -239,7 +239,9 @@ RUN_DURATION = 8.0  # seconds: the whole default run takes a few minutes on 2 co
 
 
 def _config_list(values: list[str] | None) -> list[str] | None:
-    if not values:
+    """The names of repeated / comma-separated `--config` values; None when not given (all),
+    an empty list when given but naming nothing (`--config ""`, refused by `_run`)."""
+    if values is None:
         return None
     out: list[str] = []
     for v in values:
@@ -268,6 +270,10 @@ def _run(args: argparse.Namespace) -> int:
     from msjax.vio import pipeline, report
 
     configs = _config_list(args.config)
+    if args.config is not None and not configs:
+        valid = ", ".join(pipeline.CONFIGS)
+        raise InputError(f"--config {','.join(args.config)!r}: names no configuration; "
+                         f"valid: {valid} (or leave --config out for all)")  # fmt: skip
     for c in configs or ():
         if c not in pipeline.CONFIGS:
             raise InputError(f"unknown --config {c!r}; valid: {', '.join(pipeline.CONFIGS)}")
@@ -286,6 +292,12 @@ def _run(args: argparse.Namespace) -> int:
         seq = euroc.read_sequence(args.euroc)
         if seq.groundtruth is None or seq.imu is None:
             raise InputError(f"--euroc {args.euroc}: needs imu0/ and ground truth")
+        # Readable but too short to run on (a header-only csv): said here, naming the data.
+        counts = (("imu0/data.csv: IMU samples", seq.imu.num_samples),
+                  ("ground truth: poses", seq.groundtruth.trajectory.num_poses))  # fmt: skip
+        for what, count in counts:
+            if count < 2:
+                raise InputError(f"--euroc {args.euroc}: {what}: {count}, at least 2 are needed")
     else:
         duration = RUN_DURATION if args.duration is None else args.duration
         seq = synthetic.sequence(
@@ -307,6 +319,11 @@ def _run(args: argparse.Namespace) -> int:
         written.append(args.json)
     print(f"wrote {len(written)} files to {args.out}")
     if not report.any_measured(result):
+        bad = result.get("input_errors") or {}
+        if bad:  # nothing measured because an input is bad (an undecodable image): exit 2
+            config, message = next(iter(bad.items()))
+            raise InputError(f"{message} (configuration {config}; no configuration produced a "
+                             "VO or EKF estimate)")  # fmt: skip
         print("msjax run: no configuration produced a VO or EKF estimate from any measurement",
               file=sys.stderr)  # fmt: skip
         return 1

@@ -281,9 +281,9 @@ def check_output_dir(
 
     Raises:
         OutputError: `path` is a file; its folder cannot be created; it is not writable; it
-            holds (or is) an input; it is non-empty and not this command's own earlier output
-            and `overwrite` is False; or it would be replaced and is `/`, the home folder, the
-            current folder or a folder above it.
+            holds (or is) an input, or lies inside an input folder; it is non-empty and not
+            this command's own earlier output and `overwrite` is False; or it would be
+            replaced and is `/`, the home folder, the current folder or a folder above it.
     """
     p = pathlib.Path(path)
     if p.exists() and not p.is_dir():
@@ -292,6 +292,10 @@ def check_output_dir(
     for inp in inputs:
         if inp is not None and (os.path.exists(inp) and is_inside(inp, p)):
             raise OutputError(f"{what} {path}: holds the input {inp}; choose another folder")
+        if inp is not None and os.path.isdir(inp) and is_inside(p, inp):
+            # Output written into an input folder mixes with (and a later run reads) the input.
+            raise OutputError(f"{what} {path}: is inside the input folder {inp}; an input is "
+                              "never an output, choose another folder")  # fmt: skip
     if not p.is_dir():
         return p
     if not os.access(p, os.W_OK | os.X_OK):

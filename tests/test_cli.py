@@ -3,6 +3,7 @@
 
 import json
 import pathlib
+import types
 
 import pytest
 
@@ -217,6 +218,58 @@ def test_run_output_folder_ownership_and_no_measurements(tmp_path, monkeypatch, 
     code, err = _exit(["run", "--config", "visible", "--out", str(foreign), "--json",
                        str(tmp_path / "notes.json")], capsys)  # fmt: skip
     assert code == 2 and "msjax did not write it" in _one_line(err)
+
+
+@pytest.mark.parametrize("config", ["", ",", " , "])
+def test_run_config_naming_nothing_is_refused(config, tmp_path, monkeypatch, capsys):
+    # `--config ""` is not "all configurations" (nor an empty run): one line, exit 2, no work.
+    monkeypatch.chdir(tmp_path)
+    code, err = _exit(["run", "--config", config], capsys)
+    assert code == 2 and "names no configuration" in _one_line(err)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("short", ["imu", "groundtruth"])
+def test_run_euroc_too_short_is_bad_input(short, tmp_path, monkeypatch, capsys):
+    # A header-only imu0/data.csv (or ground truth) reads as 0 samples: bad input naming the
+    # data, exit 2 before any work (it was an IndexError, exit 1, inside the pipeline).
+    import numpy as np
+
+    from msjax.data import euroc
+    from msjax.data.sequence import GroundTruth, ImuData, Trajectory
+    from msjax.vio import pipeline
+
+    n_imu, n_gt = (0, 5) if short == "imu" else (5, 1)
+    imu = ImuData(np.arange(n_imu) * 0.005, np.zeros((n_imu, 3)), np.zeros((n_imu, 3)))
+    gt = GroundTruth(Trajectory(np.arange(n_gt) * 0.005, np.zeros((n_gt, 3)),
+                                np.tile([1.0, 0, 0, 0], (n_gt, 1))))  # fmt: skip
+    seq = types.SimpleNamespace(imu=imu, groundtruth=gt)
+    monkeypatch.setattr(euroc, "read_sequence", lambda root: seq)
+    monkeypatch.setattr(pipeline, "run_sequence", lambda *a, **k: pytest.fail("ran"))
+    (tmp_path / "seq").mkdir()
+    code, err = _exit(["run", "--euroc", str(tmp_path / "seq"), "--out", str(tmp_path / "o")],
+                      capsys)  # fmt: skip
+    line = _one_line(err)
+    assert code == 2 and "at least 2 are needed" in line and str(tmp_path / "seq") in line
+    assert ("IMU samples: 0" if short == "imu" else "ground truth: poses: 1") in line
+
+
+def test_run_bad_image_is_bad_input_not_internal(tmp_path, monkeypatch, capsys):
+    # Nothing measured because a configuration raised an InputError (an undecodable image,
+    # recorded by run_sequence in "input_errors"): exit 2 naming the file, not the generic
+    # "no configuration produced" exit 1. The table and outputs are still written (§15).
+    from msjax.vio import pipeline
+
+    monkeypatch.chdir(tmp_path)
+    _fake_run(monkeypatch, measured=0)
+    fake = pipeline.run_sequence
+    message = "seq/cam0/data/5.png: image (frame 2) cannot be decoded"
+    monkeypatch.setattr(pipeline, "run_sequence",
+                        lambda *a, **k: {**fake(), "input_errors": {"visible": message}})
+    code, err = _exit(["run", "--config", "visible", "--quiet"], capsys)
+    line = _one_line(err)
+    assert code == 2 and line.startswith(f"msjax run: {message}") and "visible" in line
+    assert (tmp_path / "msjax-out" / "summary.json").exists()
 
 
 def test_error_convention(monkeypatch, capsys):

@@ -74,6 +74,11 @@ def test_check_output_dir_bad_paths(tmp_path, monkeypatch):
     (data / "seq").mkdir(parents=True)
     with pytest.raises(OutputError, match="holds the input"):
         files.check_output_dir(data, command="run", overwrite=True, inputs=[data / "seq"])
+    # Nor inside an input folder (new or existing, even with overwrite): it would mix with it.
+    for inside in (data / "seq" / "results", data / "seq" / "a" / "b"):
+        with pytest.raises(OutputError, match="is inside the input folder"):
+            files.check_output_dir(inside, command="run", overwrite=True, inputs=[data / "seq"])
+    assert not (data / "seq" / "results").exists()
     monkeypatch.chdir(data)  # never the current folder or one above it, even with overwrite
     with pytest.raises(OutputError, match="current folder"):
         files.check_output_dir(tmp_path, command="run", overwrite=True)

@@ -54,6 +54,7 @@ import numpy as np
 from jaxtyping import ArrayLike
 
 from msjax.data.sequence import Sequence, Trajectory
+from msjax.errors import InputError
 from msjax.eval import metrics
 from msjax.filters import eskf, imu, ins, measurements, state
 from msjax.geometry import quaternion, se3
@@ -512,9 +513,11 @@ def run_sequence(
     Returns:
         `{"sequence", "seed", "frames", "results": {config: {"ins"|"vo"|"ekf": {"ate",
         "rpe", "drift_percent", "status", ...}}}, "trajectories": {config: {method:
-        Trajectory}}, "groundtruth": Trajectory, "timing": {config: {...}}}`; the first four
-        keys are JSON-able. A configuration that raises is recorded as `"status": "failed:
-        <message>"` for VO and EKF (INS does not depend on it) and the others go on.
+        Trajectory}}, "groundtruth": Trajectory, "timing": {config: {...}}, "input_errors":
+        {config: message}}`; the first four keys are JSON-able. A configuration that raises is
+        recorded as `"status": "failed: <message>"` for VO and EKF (INS does not depend on it)
+        and the others go on; when what it raised is an `InputError` (bad input, e.g. an image
+        that cannot be decoded) its one-line message is also in `input_errors`.
     """
     configs = tuple(configs)
     for c in configs:
@@ -543,6 +546,7 @@ def run_sequence(
     results: dict[str, Any] = {}
     trajectories: dict[str, dict[str, Trajectory]] = {}
     timing: dict[str, dict[str, float]] = {}
+    input_errors: dict[str, str] = {}
     for config in configs:
         trajectories[config] = {"ins": ins_traj}
         try:
@@ -575,6 +579,8 @@ def run_sequence(
             }  # fmt: skip
         except Exception as e:  # one configuration failing must not stop the others (§15)
             message = f"{type(e).__name__}: {e}"
+            if isinstance(e, InputError):  # bad input (an undecodable image): the CLI's exit 2
+                input_errors[config] = " ".join(str(e).split())
             results[config] = {"ins": ins_entry, "vo": _failed(message), "ekf": _failed(message)}
     return {
         "sequence": seq.name,
@@ -584,4 +590,5 @@ def run_sequence(
         "trajectories": trajectories,
         "groundtruth": fr.groundtruth,
         "timing": timing,
+        "input_errors": input_errors,
     }

@@ -203,3 +203,20 @@ def test_format_table_shows_measured_pairs_per_modality():
     ins, vo, ekf = lines[3:6]
     assert ins.split()[-2:] == ["-", "ok"]
     assert vo.split()[-2:] == ekf.split()[-2:] == ["7/9+0/9", "ok"]
+
+
+def test_a_configuration_failing_on_bad_input_is_recorded_as_an_input_error(sim_sequence):
+    # An InputError (an undecodable image) is bad input: its one line is in "input_errors",
+    # which the command line turns into exit 2; any other exception is not.
+    from msjax.data import DataFormatError
+
+    def measure(config):
+        if config == "visible":
+            raise DataFormatError("seq/cam0/data/5.png: image (frame 2)\ncannot be decoded")
+        raise RuntimeError("simulated front-end crash")
+
+    out = pl.run_sequence(sim_sequence, ["visible", "thermal"], measure=measure, progress=False)
+    assert out["input_errors"] == {"visible": "seq/cam0/data/5.png: image (frame 2) cannot be "
+                                   "decoded"}  # fmt: skip
+    assert out["results"]["visible"]["vo"]["status"].startswith("failed: DataFormatError")
+    assert out["results"]["thermal"]["ekf"]["status"].startswith("failed: RuntimeError")
