@@ -22,6 +22,11 @@ from msjax import files
 from msjax.errors import InputError
 from msjax.montecarlo import StudyResult, study
 
+MAX_RUNS = 1_000_000
+"""Most `--runs` (and `--chunk`): a million 30 s runs already take hours and gigabytes."""
+MAX_SEED = 2**32 - 1
+"""Largest `--seed`, as every msjax command (`msjax.cli.MAX_SEED`)."""
+
 
 def plot_paths(path: str | pathlib.Path) -> list[pathlib.Path]:
     """The three PNGs `write_plots` writes for `path` (a file stem, a `.png` name or a folder):
@@ -132,12 +137,15 @@ def _faults_command(args: argparse.Namespace) -> int:
 
 def run_command(args: argparse.Namespace) -> int:
     """Run `msjax montecarlo` from parsed arguments; prints a summary; returns 0."""
-    if args.runs < 1:
-        raise InputError(f"msjax montecarlo: --runs must be >= 1, got {args.runs}")
-    if args.chunk < 1:
-        raise InputError(f"msjax montecarlo: --chunk must be >= 1, got {args.chunk}")
-    if args.seed < 0:
-        raise InputError(f"msjax montecarlo: --seed must be >= 0, got {args.seed}")
+    # Integers in range, as the other commands' (`msjax.cli.int_range`): 10**12 runs was a
+    # MemoryError (exit 1) listing the chunk starts; a seed above 2**32 - 1 was taken silently.
+    for name, count, least, top in (("--runs", args.runs, 1, MAX_RUNS),
+                                    ("--chunk", args.chunk, 1, MAX_RUNS),
+                                    ("--seed", args.seed, 0, MAX_SEED)):  # fmt: skip
+        if count < least:
+            raise InputError(f"msjax montecarlo: {name} must be >= {least}, got {count}")
+        if count > top:
+            raise InputError(f"msjax montecarlo: {name} must be <= {top}, got {count}")
     # Non-finite or absurd numbers are refused here, before any compilation (one line, exit 2
     # through `msjax.cli.main`); the study's own checks cover their consistency.
     for option, value, most in (("--seconds", args.seconds, 3600.0),
