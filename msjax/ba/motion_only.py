@@ -40,6 +40,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from msjax.ba import covariance as cov_lib
 from msjax.ba import robust as robust_lib
+from msjax.errors import InputError
 from msjax.geometry import se3, so3
 from msjax.geometry.camera import PinholeCamera
 
@@ -299,31 +300,31 @@ def solve(
     one with every `u_R` masked, and the kernel is a traced index (`robust.select`).
     """
     if backend not in ("optimistix", "jaxopt"):
-        raise ValueError(f"backend must be 'optimistix' or 'jaxopt', got {backend!r}")
+        raise InputError(f"backend must be 'optimistix' or 'jaxopt', got {backend!r}")
     if isinstance(scale, int | float) and not (math.isfinite(scale) and scale > 0):
-        raise ValueError(f"scale must be a finite number of pixels > 0, got {scale!r}")
+        raise InputError(f"scale must be a finite number of pixels > 0, got {scale!r}")
     kernel = robust_lib.index(robust)
     d = 3 if stereo else 2
     shapes = (jnp.shape(points_w), jnp.shape(observations), jnp.shape(mask))
     n = shapes[0][0] if len(shapes[0]) == 2 else -1
     if shapes[0] != (n, 3) or shapes[1] != (n, d) or shapes[2] != (n,):
-        raise ValueError(
+        raise InputError(
             f"solve takes points_w (n, 3), observations (n, {d}) ({'stereo' if stereo else 'mono'}"
             f") and mask (n,); got {shapes[0]}, {shapes[1]}, {shapes[2]}"
         )
     if stereo and baseline is None:
-        raise ValueError("baseline is required when stereo=True")
+        raise InputError("baseline is required when stereo=True")
     if mask_right is not None and not stereo:
-        raise ValueError("mask_right is only meaningful with stereo=True")
+        raise InputError("mask_right is only meaningful with stereo=True")
     if mask_right is not None and jnp.shape(mask_right) != (n,):
-        raise ValueError(f"mask_right must be ({n},), got {jnp.shape(mask_right)}")
+        raise InputError(f"mask_right must be ({n},), got {jnp.shape(mask_right)}")
     if jnp.shape(pose0.rotation) != (3, 3) or jnp.shape(pose0.translation) != (3,):
-        raise ValueError(
+        raise InputError(
             f"pose0 must be one pose, rotation (3, 3) and translation (3,); got "
             f"{jnp.shape(pose0.rotation)}, {jnp.shape(pose0.translation)}"
         )
     if any(jnp.shape(c) != () for c in camera):
-        raise ValueError("camera fields must be scalars (vmap for one camera per problem)")
+        raise InputError("camera fields must be scalars (vmap for one camera per problem)")
     dtype = jnp.result_type(points_w, observations, pose0.rotation, pose0.translation, float)
     obs = jnp.asarray(observations, dtype)
     m = jnp.asarray(mask, bool)

@@ -201,48 +201,48 @@ def make_inputs(
     t = np.asarray(timestamps, dtype=np.float64)
     g, a = np.asarray(gyro), np.asarray(accel)
     if t.ndim != 1 or t.shape[0] < 2:
-        raise ValueError(f"timestamps must have shape (n,) with n >= 2, got {t.shape}")
+        raise InputError(f"timestamps must have shape (n,) with n >= 2, got {t.shape}")
     n = t.shape[0]
     if g.shape != (n, 3) or a.shape != (n, 3):
-        raise ValueError(f"gyro and accel must have shape ({n}, 3), got {g.shape}, {a.shape}")
+        raise InputError(f"gyro and accel must have shape ({n}, 3), got {g.shape}, {a.shape}")
     bad = np.flatnonzero(~np.isfinite(t))
     if bad.size:
-        raise ValueError(f"timestamps[{bad[0]}] is not finite ({t[bad[0]]})")
+        raise InputError(f"timestamps[{bad[0]}] is not finite ({t[bad[0]]})")
     steps = np.diff(t)
     bad = np.flatnonzero(~(steps > 0))
     if bad.size:
         i = int(bad[0])
         kind = "duplicated" if steps[i] == 0 else "decreasing"
-        raise ValueError(
+        raise InputError(
             f"timestamps must be strictly increasing: {kind} at index {i + 1} "
             f"({t[i + 1]!r} after {t[i]!r})"
         )
     m = int(measurement_dim)
     if slots is not None and int(slots) < 1:
-        raise ValueError(f"slots must be None or >= 1, got {slots}")
+        raise InputError(f"slots must be None or >= 1, got {slots}")
     s = 1 if slots is None else int(slots)
     z = np.zeros((n - 1, s, m))
     z_cov = np.broadcast_to(np.eye(m), (n - 1, s, m, m)).copy()
     has = np.zeros((n - 1, s), bool)
     for k, value in (measurements or {}).items():
         if not 0 <= int(k) < n - 1:
-            raise ValueError(f"measurement slot {k} outside the {n - 1} steps")
+            raise InputError(f"measurement slot {k} outside the {n - 1} steps")
         entries: list = [value] if slots is None else list(value)
         if len(entries) > s:
-            raise ValueError(f"measurement {k}: {len(entries)} entries for {s} slots")
+            raise InputError(f"measurement {k}: {len(entries)} entries for {s} slots")
         for j, entry in enumerate(entries):
             if entry is None:
                 continue
             zk, rk = np.asarray(entry[0], np.float64), np.asarray(entry[1], np.float64)
             if zk.shape != (m,) or rk.shape != (m, m):
-                raise ValueError(f"measurement {k} slot {j}: z must be ({m},) and R ({m}, {m})")
+                raise InputError(f"measurement {k} slot {j}: z must be ({m},) and R ({m}, {m})")
             z[int(k), j], z_cov[int(k), j], has[int(k), j] = zk, rk, True
     if slots is None:
         z, z_cov, has = z[:, 0], z_cov[:, 0], has[:, 0]
     stepped = has if slots is None else has.any(axis=1)
     clone = stepped.copy() if clone_after is None else np.asarray(clone_after, bool)
     if clone.shape != (n - 1,):
-        raise ValueError(f"clone_after must have shape ({n - 1},), got {clone.shape}")
+        raise InputError(f"clone_after must have shape ({n - 1},), got {clone.shape}")
     return RunInputs(
         jnp.asarray(steps), jnp.asarray(g[:-1]), jnp.asarray(a[:-1]), jnp.asarray(z),
         jnp.asarray(z_cov), jnp.asarray(has), jnp.asarray(clone),
@@ -311,7 +311,7 @@ def inject(fs: FilterState, dx: Float[ArrayLike, "24"]) -> FilterState:
     """
     d = jnp.asarray(dx)
     if d.shape != (DIM,):
-        raise ValueError(f"dx must have shape ({DIM},), got {tuple(d.shape)}")
+        raise InputError(f"dx must have shape ({DIM},), got {tuple(d.shape)}")
     qc = quaternion.normalize(quaternion.multiply(fs.clone_quaternion, quaternion.exp(d[CTH])))
     return FilterState(boxplus(fs.nominal, d[:ERROR_DIM]), fs.clone_position + d[CP], qc,
                        fs.covariance)
@@ -386,7 +386,7 @@ def initial_state(
     nominal = check_nominal(nominal, "initial_state: nominal")
     s = jnp.asarray(sigmas)
     if s.shape != (ERROR_DIM,):
-        raise ValueError(f"sigmas must have shape ({ERROR_DIM},), got {tuple(s.shape)}")
+        raise InputError(f"sigmas must have shape ({ERROR_DIM},), got {tuple(s.shape)}")
     # Checked with numpy on the caller's concrete values: under jit even an operation on
     # constants is staged out, and `bool` of its result would raise.
     if not is_traced(sigmas):
@@ -588,7 +588,7 @@ def _update(fs: FilterState, model: Model, z, noise_cov, gate, enabled):
     z = jnp.asarray(z, dtype)
     r = jnp.asarray(noise_cov, dtype)
     if z.shape != (m,) or r.shape != (m, m):
-        raise ValueError(
+        raise InputError(
             f"{type(model).__name__} needs z ({m},) and noise_cov ({m}, {m}), got "
             f"{tuple(z.shape)} and {tuple(r.shape)}"
         )
@@ -700,9 +700,9 @@ def run(
         ("clone_after", inputs.clone_after, (n,)),
     ):
         if jnp.shape(arr) != shape:
-            raise ValueError(f"inputs.{name} must have shape {shape}, got {jnp.shape(arr)}")
+            raise InputError(f"inputs.{name} must have shape {shape}, got {jnp.shape(arr)}")
     if method not in ("euler", "rk4"):
-        raise ValueError(f"method must be 'euler' or 'rk4', got {method!r}")
+        raise InputError(f"method must be 'euler' or 'rk4', got {method!r}")
     pose_index = jnp.concatenate([jnp.arange(0, 3), jnp.arange(6, 9)])
     dtype = initial.covariance.dtype
     if method == "rk4":

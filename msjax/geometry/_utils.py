@@ -3,6 +3,8 @@
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
+from msjax.errors import InputError
+
 
 def small_angle_threshold(dtype) -> float:
     """Squared-angle threshold below which Taylor branches are used.
@@ -23,11 +25,12 @@ def as_float(x: ArrayLike) -> Array:
 
 
 def check_last_dims(name: str, x: Array, dims: tuple[int, ...]) -> None:
-    """Raise a `ValueError` naming `name` unless `x.shape` ends with `dims` (trace time)."""
+    """Raise `InputError` (a `ValueError`) naming `name` unless `x.shape` ends with `dims`
+    (at trace time)."""
     k = len(dims)
     if x.ndim < k or tuple(x.shape[x.ndim - k :]) != dims:
         want = "(..., " + ", ".join(str(d) for d in dims) + ")"
-        raise ValueError(f"{name} must have shape {want}, got {tuple(x.shape)}")
+        raise InputError(f"{name} must have shape {want}, got {tuple(x.shape)}")
 
 
 def cross(a: Array, b: Array) -> Array:

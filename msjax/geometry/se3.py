@@ -14,6 +14,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
+from msjax.errors import InputError
 from msjax.geometry import so3
 from msjax.geometry._utils import as_float, check_last_dims, matvec
 
@@ -42,7 +43,7 @@ def _checked(pose: Pose, name: str = "pose") -> Pose:
     check_last_dims(f"{name}.rotation", r, (3, 3))
     check_last_dims(f"{name}.translation", t, (3,))
     if r.shape[:-2] != t.shape[:-1]:
-        raise ValueError(
+        raise InputError(
             f"{name}: rotation batch shape {r.shape[:-2]} != translation batch shape {t.shape[:-1]}"
         )
     return Pose(r, t)
@@ -76,7 +77,7 @@ def transform_points(pose: Pose, points: Float[ArrayLike, "*b n 3"]) -> Float[Ar
     if x.ndim == len(batch) + 2 and x.shape[:-2] == batch:
         r = pose.rotation[..., None, :, :]
         return jnp.einsum("...ij,...j->...i", r, x) + pose.translation[..., None, :]
-    raise ValueError(
+    raise InputError(
         f"points must have shape {(*batch, 3)} or {(*batch, 'n', 3)} for a pose of batch shape "
         f"{batch}, got {x.shape}"
     )

@@ -298,3 +298,15 @@ def test_invalid_pose0_or_scale_is_flagged_not_solved():
         _broadcast(start, DRAWS), *_tile(pw[0]), np.broadcast_to(obs[0], (DRAWS, N, 2)), mask, CAM
     )
     assert np.all(neg.status == mo.BAStatus.invalid_input)
+
+
+def test_bad_arguments_raise_input_error():
+    # Concrete bad arguments are the library's boundary error (InputError, a ValueError).
+    from msjax.errors import InputError
+
+    pose = se3.Pose(jnp.eye(3), jnp.zeros(3))
+    pts, obs, mask = np.ones((5, 3)), np.ones((5, 2)), np.ones(5, bool)
+    with pytest.raises(InputError, match="scale must be a finite number"):
+        mo.solve(pose, pts, obs, mask, CAM, scale=-1.0)
+    with pytest.raises(InputError, match="backend"):
+        mo.solve(pose, pts, obs, mask, CAM, backend="ceres")

@@ -602,3 +602,12 @@ def test_traced_zero_quaternion_initial_state_is_flagged_on_every_step():
     out = RUN(ADIS, inputs_with(IDEAL.gyro, IDEAL.accel, true_poses(), r), fs0, OFF)
     assert np.all(np.asarray(out.status) & eskf.IMU_SKIPPED)
     assert not np.any(np.asarray(out.accepted))
+
+
+def test_initial_state_bad_sigmas_shape_is_input_error():
+    from msjax.errors import InputError
+
+    nominal = state.NominalState(jnp.zeros(3), jnp.zeros(3), jnp.array([1.0, 0, 0, 0]),
+                                 jnp.zeros(3), jnp.zeros(3), jnp.array([0, 0, -9.81]))  # fmt: skip
+    with pytest.raises(InputError, match=r"sigmas must have shape \(18,\)"):
+        eskf.initial_state(nominal, jnp.ones(3))

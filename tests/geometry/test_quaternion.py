@@ -192,3 +192,11 @@ def test_float32(rng):
     far = np.linalg.norm(w, axis=-1) < np.pi - 1e-2
     np.testing.assert_allclose(np.asarray(quat.log(q))[far], w[far], atol=1e-5)
     _same_up_to_sign(quat.from_matrix(quat.to_matrix(q)), q, 1e-6)
+
+
+def test_wrong_shape_raises_input_error():
+    # The library's boundary error (msjax.errors.InputError, a ValueError), naming the argument.
+    from msjax.errors import InputError
+
+    with pytest.raises(InputError, match=r"q must have shape \(\.\.\., 4\), got \(3,\)"):
+        quat.normalize(jnp.zeros(3))

@@ -108,3 +108,10 @@ def test_mismatched_batch_raises():
     bad = se3.Pose(jnp.zeros((2, 3, 3)), jnp.zeros((3, 3)))
     with pytest.raises(ValueError, match="batch shape"):
         se3.inverse(bad)
+
+
+def test_bad_pose_shapes_raise_input_error():
+    from msjax.errors import InputError
+
+    with pytest.raises(InputError, match="batch shape"):
+        se3.compose(se3.Pose(jnp.zeros((2, 3, 3)), jnp.zeros((3, 3))), se3.identity())
