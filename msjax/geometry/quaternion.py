@@ -97,7 +97,9 @@ def from_matrix(matrix: Float[ArrayLike, "*b 3 3"]) -> Float[Array, "*b 4"]:
 
     Of the four algebraically equal formulas (one per largest of `4w², 4x², 4y², 4z²`) the one
     with the largest square root is used, so the result is accurate everywhere, including at
-    rotations of pi; the unused branches see a safe argument so gradients stay finite.
+    rotations of pi; the unused branches see a safe argument so gradients stay finite. A matrix
+    that is no rotation (`|RᵀR - I|` above `FROM_MATRIX_TOL`, a reflection, or non-finite)
+    gives NaN.
     """
     m = as_float(matrix)
     check_last_dims("matrix", m, (3, 3))
@@ -140,7 +142,24 @@ def from_matrix(matrix: Float[ArrayLike, "*b 3 3"]) -> Float[Array, "*b 4"]:
     for k in (2, 1, 0):
         q = jnp.where((best == k)[..., None], candidates[k], q)
     q = jnp.where(q[..., :1] < 0, -q, q)
-    return normalize(q)
+    # A matrix that is no rotation (not orthonormal to FROM_MATRIX_TOL, or a reflection) has no
+    # quaternion: NaN, not the quaternion of some nearby rotation (which hid `diag(2, 1, 1)` as
+    # the identity). The test is boolean: it carries no gradient.
+    ok = _is_rotation_matrix(m)
+    return jnp.where(ok[..., None], normalize(q), jnp.nan)
+
+
+FROM_MATRIX_TOL = 1e-3
+"""Largest `|RᵀR - I|` entry `from_matrix` (and so `so3.log`) accepts as a rotation's drift:
+far above the ~1e-6 a float32 rotation gathers over thousands of products, far below any matrix
+that is something else."""
+
+
+def _is_rotation_matrix(m: Array) -> Array:
+    gram = jnp.einsum("...ji,...jk->...ik", m, m)
+    gram = gram - jnp.broadcast_to(jnp.eye(3, dtype=m.dtype), gram.shape)
+    det = jnp.sum(m[..., 0, :] * jnp.cross(m[..., 1, :], m[..., 2, :]), axis=-1)
+    return (jnp.max(jnp.abs(gram), axis=(-2, -1)) <= FROM_MATRIX_TOL) & (det > 0)
 
 
 def exp(rotvec: Float[ArrayLike, "*b 3"]) -> Float[Array, "*b 4"]:

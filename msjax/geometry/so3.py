@@ -107,9 +107,10 @@ def log(r: Float[ArrayLike, "*b 3 3"]) -> Float[Array, "*b 3"]:
     """Rotation vector `Log(R)` with angle in [0, pi].
 
     Goes through Shepperd's quaternion and an `atan2`, which stays accurate near pi where the
-    textbook `arccos((tr R - 1) / 2)` loses half its digits. A non-finite `r` gives NaN. `r` is
-    assumed to be a rotation: for another matrix (`diag(2, 1, 1)`, `2 I`) the result is the log
-    of Shepperd's (renormalised) quaternion, meaningless but finite; check `is_rotation` first.
+    textbook `arccos((tr R - 1) / 2)` loses half its digits. A matrix that is no rotation
+    (non-finite, a reflection, or `|RᵀR - I|` above `quaternion.FROM_MATRIX_TOL` = 1e-3, e.g.
+    `diag(2, 1, 1)` or `2 I`) gives NaN, not a plausible rotation vector; `is_rotation` checks
+    a tighter tolerance where a matrix enters from outside.
     """
     r = as_float(r)
     check_last_dims("r", r, (3, 3))

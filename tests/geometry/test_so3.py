@@ -8,7 +8,7 @@ import pytest
 from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation
 
-from msjax.geometry import so3
+from msjax.geometry import quaternion, so3
 
 from .rotations import random_axes, rotation_vectors
 
@@ -191,3 +191,11 @@ def test_is_rotation_detects_non_rotations(rng):
     ])
     np.testing.assert_array_equal(np.asarray(so3.is_rotation(bad)), [False] * 6)
     assert bool(so3.is_rotation(jnp.eye(3) + 1e-4, 1e-3))  # a looser, stated tolerance
+    # log (through quaternion.from_matrix) refuses the same matrices as NaN, except the drift
+    # inside FROM_MATRIX_TOL (1e-3), which it takes as the rotation it nearly is.
+    logs = np.asarray(so3.log(bad))
+    assert np.isnan(logs[:5]).all()
+    np.testing.assert_allclose(logs[5], 0.0, atol=1e-9)
+    assert np.isnan(np.asarray(quaternion.from_matrix(bad[:5]))).all()
+    # and a rotation's own float32 rounding is no reason to refuse it.
+    assert np.isfinite(np.asarray(so3.log(good.astype(jnp.float32)))).all()
