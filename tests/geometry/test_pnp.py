@@ -336,9 +336,11 @@ def test_implicit_gradient_is_the_derivative_of_the_optimum(rng):
     mask[:5] = False  # not fitted: zero derivative
 
     def solve(pw_, px_):
-        init, _ = dlt_pnp(pw_, normalize_pixels(CAM, px_), mask)
-        init = jax.lax.stop_gradient(init)
-        pose = refine_gauss_newton(init, pw_, px_, CAM, mask, num_steps=8)
+        # The iterations see constants (their path carries no gradient anyway), so nothing but
+        # the implicit step is differentiated and compiled twice.
+        cpw, cpx = jax.lax.stop_gradient((pw_, px_))
+        init, _ = dlt_pnp(cpw, normalize_pixels(CAM, cpx), mask)
+        pose = refine_gauss_newton(init, cpw, cpx, CAM, mask, num_steps=8)
         return with_implicit_gradient(pose, pw_, px_, CAM, mask).translation
 
     jac_pw, jac_px = jax.jit(jax.jacrev(solve, argnums=(0, 1)))(pw, px)

@@ -264,16 +264,16 @@ def test_gradient_flows_through_the_refinement_not_the_search():
     mask = np.ones(60, bool)
 
     def f(p):
-        return pnp_ransac(jax.random.key(0), pw, p, CAM, mask, num_hypotheses=64).pose.translation
+        res = pnp_ransac(jax.random.key(0), pw, p, CAM, mask, num_hypotheses=64)
+        return res.pose.translation, res.inliers
 
-    jac = np.asarray(jax.jit(jax.jacrev(f))(jnp.asarray(px)))  # (3, 60, 2)
+    jac, inliers = jax.jit(jax.jacrev(f, has_aux=True))(jnp.asarray(px))
+    jac, inliers = np.asarray(jac), np.asarray(inliers)  # (3, 60, 2), (60,)
     assert np.all(np.isfinite(jac)) and np.abs(jac).max() > 0
     # Outliers (the first 40 of these 60 points) are not fitted: exactly zero derivative.
-    inliers = np.asarray(jax.jit(lambda p: pnp_ransac(
-        jax.random.key(0), pw, p, CAM, mask, num_hypotheses=64).inliers)(px))  # fmt: skip
     assert inliers[40:].sum() >= 15 and not inliers[:40].any()
     np.testing.assert_array_equal(jac[:, :40], 0.0)
-    f_jit = jax.jit(f)
+    f_jit = jax.jit(lambda p: f(p)[0])
     eps = 1e-5
     for i, c in [(30, 0), (45, 1), (50, 1), (59, 0)]:
         d = np.zeros_like(px)
