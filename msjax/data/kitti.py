@@ -672,7 +672,8 @@ def read_raw(drive_dir: PathLike, *, name: str | None = None) -> Sequence:
     rot, pos, vel = oxts_poses(oxts)
     imu = ImuData(t_oxts, oxts[:, [_COL["wf"], _COL["wl"], _COL["wu"]]],
                   oxts[:, [_COL["af"], _COL["al"], _COL["au"]]])  # fmt: skip
-    gt = GroundTruth(Trajectory(t_oxts.copy(), pos, matrix_to_quaternion(rot)), velocities=vel)
+    traj = Trajectory(t_oxts.copy(), pos, matrix_to_quaternion(rot))
+    gt = GroundTruth(traj, velocities=vel)  # type: ignore[arg-type]  # numpy, not jax, arrays
     origin = datetime.date.fromordinal(_EPOCH + int(origin_ns // _DAY_NS)).isoformat()
     return Sequence(
         name=name or os.path.basename(drive), cameras=cameras, imu=imu, groundtruth=gt,

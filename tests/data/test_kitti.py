@@ -244,8 +244,8 @@ IMU_TO_VELO = """calib_time: 25-May-2012 16:47:16
 R: 9.999976e-01 7.553071e-04 -2.035826e-03 -7.854027e-04 9.998898e-01 -1.482298e-02 2.024406e-03 1.482454e-02 9.998881e-01
 T: -8.086759e-01 3.195559e-01 -7.997231e-01
 """  # noqa: E501
-STAMPS = ["2011-09-26 23:59:59.900000000", "2011-09-27 00:00:00.000000001",
-          "2011-09-27 00:00:00.1"]  # fmt: skip  (across midnight, nanosecond digits)
+# across midnight, with nanosecond digits
+STAMPS = ["2011-09-26 23:59:59.900000000", "2011-09-27 00:00:00.000000001", "2011-09-27 00:00:00.1"]
 CAM_STAMPS = ["2011-09-26 23:59:59.95", *STAMPS[1:]]
 
 
@@ -296,6 +296,7 @@ def test_raw_drive_calibration_chain_imu_and_mercator_groundtruth(tmp_path):
     left = seq.cameras["cam0"]
     assert left.camera.fx == 7.215377e02 and left.resolution == (16, 8)
     assert seq.metadata["baseline_m"] == pytest.approx(0.5371, abs=1e-4)
+
     # T_bc (camera to IMU) = inverse of R_rect_00 T_cam_velo T_velo_imu (pykitti's T_cam0_imu).
     def rigid(text):
         vals = dict(line.split(":", 1) for line in text.splitlines())
@@ -315,16 +316,22 @@ def test_raw_drive_calibration_chain_imu_and_mercator_groundtruth(tmp_path):
                                [-seq.metadata["baseline_m"], 0, 0], atol=1e-9)  # fmt: skip
     # Ground truth: the devkit's Mercator construction relative to frame 0, recomputed here.
     er, scale = 6378137.0, math.cos(math.radians(rows[0, 0]))
-    t = np.stack([scale * np.radians(rows[:, 1]) * er,
-                  scale * er * np.log(np.tan(np.radians(90 + rows[:, 0]) / 2)), rows[:, 2]], 1)
+    t = np.stack(
+        [
+            scale * np.radians(rows[:, 1]) * er,
+            scale * er * np.log(np.tan(np.radians(90 + rows[:, 0]) / 2)),
+            rows[:, 2],
+        ],
+        1,
+    )
     r = np.stack([_rotations(*rows[k, 3:6]) for k in range(3)])
     gt = seq.groundtruth.trajectory
     np.testing.assert_allclose(gt.positions, (t - t[0]) @ r[0], atol=1e-6)  # R0ᵀ (t - t0)
     rel = Rotation.from_matrix(np.einsum("ji,njk->nik", r[0], r))
     q = Rotation.from_quat(gt.quaternions, scalar_first=True)
     np.testing.assert_allclose((q.inv() * rel).magnitude(), 0, atol=1e-9)
-    np.testing.assert_allclose(gt.positions[0], 0, atol=0) and np.testing.assert_allclose(
-        gt.quaternions[0], [1, 0, 0, 0], atol=1e-12)  # fmt: skip
+    np.testing.assert_array_equal(gt.positions[0], 0)
+    np.testing.assert_allclose(gt.quaternions[0], [1, 0, 0, 0], atol=1e-12)
     np.testing.assert_allclose(seq.groundtruth.velocities, [[2.0, 1.0, 0.1]] * 3 @ r[0],
                                atol=1e-12)  # fmt: skip
     rot, pos, _ = oxts_poses(rows[1:])
