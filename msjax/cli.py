@@ -8,8 +8,10 @@ Commands that exist today (`msjax --help` lists them):
 - `msjax montecarlo`: ESKF drift and consistency over many simulated runs in one `vmap`.
 - `msjax run`: the VIO pipeline (`msjax.vio.pipeline`): INS alone, VO alone and the EKF for
   every camera configuration on the embedded synthetic sequence (default `traj1-none-empty`,
-  8 s at 640x480, rendered deterministically and cached), any grid sequence (`--sequence`) or an
-  EuRoC folder (`--euroc`); prints one table and writes TUM trajectories, PNG plots and
+  8 s at 640x480, rendered deterministically and cached), any grid sequence (`--sequence`), an
+  EuRoC folder (`--euroc`) or a KITTI odometry folder (`--kitti`, VO only: KITTI odometry has no
+  IMU; without ground truth the VO is computed and written but not scored); prints one table
+  (and the VO's frame pairs per second) and writes TUM trajectories, PNG plots and
   `summary.json` to `./msjax-out/` (`--out`; its own earlier output there is replaced as a
   whole, another folder needs `--overwrite`). A VO or EKF row that used no measurement says
   `no measurements`; when no configuration measured anything the command exits with code 1.
@@ -266,7 +268,7 @@ def _persistent_compilation_cache() -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from msjax import files
-    from msjax.data import euroc, synthetic
+    from msjax.data import euroc, kitti, synthetic
     from msjax.vio import pipeline, report
 
     configs = _config_list(args.config)
@@ -277,10 +279,11 @@ def _run(args: argparse.Namespace) -> int:
     for c in configs or ():
         if c not in pipeline.CONFIGS:
             raise InputError(f"unknown --config {c!r}; valid: {', '.join(pipeline.CONFIGS)}")
-    if args.euroc is not None and not os.path.isdir(args.euroc):
-        raise InputError(f"--euroc {args.euroc}: not a folder")
+    for flag, folder in (("--euroc", args.euroc), ("--kitti", args.kitti)):
+        if folder is not None and not os.path.isdir(folder):
+            raise InputError(f"{flag} {folder}: not a folder")
     # Outputs are checked before the work: a long run never ends with an error about them.
-    inputs = [args.euroc]
+    inputs = [args.euroc, args.kitti]
     files.check_output_dir(args.out, command="run", overwrite=args.overwrite, inputs=inputs)
     if args.json is not None:
         files.check_output_file(args.json, what="--json", overwrite=args.overwrite,
@@ -290,14 +293,18 @@ def _run(args: argparse.Namespace) -> int:
                              "holds summary.json")  # fmt: skip
     if args.euroc is not None:
         seq = euroc.read_sequence(args.euroc)
-        if seq.groundtruth is None or seq.imu is None:
-            raise InputError(f"--euroc {args.euroc}: needs imu0/ and ground truth")
-        # Readable but too short to run on (a header-only csv): said here, naming the data.
-        counts = (("imu0/data.csv: IMU samples", seq.imu.num_samples),
-                  ("ground truth: poses", seq.groundtruth.trajectory.num_poses))  # fmt: skip
+        # Without imu0/ or ground truth the run is VO only / unscored (msjax.vio.pipeline);
+        # present but too short to run on (a header-only csv): said here, naming the data.
+        counts = []
+        if seq.imu is not None:
+            counts.append(("imu0/data.csv: IMU samples", seq.imu.num_samples))
+        if seq.groundtruth is not None:
+            counts.append(("ground truth: poses", seq.groundtruth.trajectory.num_poses))
         for what, count in counts:
             if count < 2:
                 raise InputError(f"--euroc {args.euroc}: {what}: {count}, at least 2 are needed")
+    elif args.kitti is not None:
+        seq = kitti.read_odometry(args.kitti)
     else:
         duration = RUN_DURATION if args.duration is None else args.duration
         seq = synthetic.sequence(
@@ -433,15 +440,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="the VIO pipeline: INS, VO and EKF per camera configuration, scored against GT",
         description="Runs INS alone, stereo VO alone and the error-state EKF (IMU + VO) for "
         "every camera configuration (visible, thermal, multispectral, fourway, union) on a "
-        f"synthetic grid sequence (default {RUN_SEQUENCE}, {RUN_DURATION:g} s) or an EuRoC "
-        "folder, prints ATE / RPE / drift per method and configuration, and writes TUM "
-        "trajectories, PNG plots and summary.json to --out.",
+        f"synthetic grid sequence (default {RUN_SEQUENCE}, {RUN_DURATION:g} s), an EuRoC "
+        "folder or a KITTI odometry folder (VO only: no IMU), prints ATE / RPE / drift per "
+        "method and configuration, and writes TUM trajectories, PNG plots and summary.json "
+        "to --out.",
     )
     p.add_argument(
         "--sequence", type=grid_name, default=RUN_SEQUENCE, help=f"grid name ({RUN_SEQUENCE})"
     )
     p.add_argument("--seed", type=seed_int, default=0, help="sequence and RANSAC seed (0)")
-    p.add_argument("--euroc", default=None, help="run on this EuRoC/ASL folder instead")
+    source = p.add_mutually_exclusive_group()
+    source.add_argument("--euroc", default=None, help="run on this EuRoC/ASL folder instead")
+    source.add_argument(
+        "--kitti", default=None, metavar="DIR",
+        help="run on this KITTI odometry folder instead (image_0/1 or image_l/r, calib.txt; "
+        "optional times.txt and poses.txt): visible VO only",
+    )  # fmt: skip
     p.add_argument(
         "--config", action="append", default=None,
         help="configuration(s), repeatable or comma-separated (default: all available)",

@@ -35,6 +35,17 @@ sequences (integer nanoseconds) and EuRoC; otherwise `prepare` raises a `ValueEr
 frame. The ground truth is taken at the frame times (linear / slerp interpolation between its
 samples, exact where they coincide).
 
+IMU and ground truth are optional (DESIGN.md §9), and what is absent says why in its entry:
+- no IMU (a KITTI odometry folder): the frames are the reference camera's timestamps; only the
+  VO runs; the INS and EKF entries are `{"status": ABSENT_NO_IMU, "ate": None, ...}` and they
+  have no trajectory.
+- no ground truth: the VO starts at the identity (the world is the body at frame 0); the INS and
+  EKF, which need a start state (velocity, attitude to gravity) that msjax cannot yet find by
+  itself, are `ABSENT_NO_START`; the VO trajectory is computed and its entry has the status
+  `UNSCORED` with every metric None. `UNSCORED` is an estimate, not a failure
+  (`msjax.vio.report.any_measured` counts it).
+With both present the run is exactly the one described above.
+
 Metrics (`msjax.eval.metrics`): ATE after SE(3) Umeyama alignment (evo's `evo_ape -a`, metres),
 RPE between consecutive frames (translation, m, and rotation, deg), and drift % = the final
 position error (unaligned: every method starts at the ground truth) / the distance travelled.
@@ -93,6 +104,14 @@ IMU_NOISE = {"msjax.data.synthetic": imu.MTI_G_710, "euroc": imu.ADIS16448}
 
 SLOTS = 2
 """Measurement slots of the EKF per frame step (two: "union" = visible + thermal)."""
+
+ABSENT_NO_IMU = "absent: no IMU"
+"""Status of the INS and EKF entries of a sequence without IMU (a VO-only run)."""
+ABSENT_NO_START = "absent: no ground truth to start the INS from"
+"""Status of the INS and EKF entries of a sequence with IMU but no ground truth: their start
+state (velocity, attitude to gravity) would come from it; msjax has no initialiser yet."""
+UNSCORED = "unscored: no ground truth"
+"""Status of an estimate (VO) of a sequence without ground truth: computed, metrics None."""
 
 
 # --------------------------------------------------------------------------- frames, IMU, GT
@@ -158,7 +177,8 @@ def prepare(seq: Sequence, config_camera: str, frames: int | None = None) -> Fra
     """The frame times of camera `config_camera`, their IMU indices, the IMU slice and the GT.
 
     Args:
-        seq: a sequence with IMU and ground truth.
+        seq: a sequence with IMU and ground truth (`run_sequence` runs without them through
+            `frame_times`).
         config_camera: the camera whose timestamps are the frames (the reference camera).
         frames: use the first `frames` frames (>= 2); None: all.
 
@@ -168,13 +188,7 @@ def prepare(seq: Sequence, config_camera: str, frames: int | None = None) -> Fra
     """
     if seq.imu is None:
         raise ValueError(f"sequence {seq.name!r} has no IMU")
-    times = np.asarray(seq.cameras[config_camera].timestamps, np.float64)
-    if frames is not None:
-        if frames < 2:
-            raise ValueError(f"frames must be >= 2, got {frames}")
-        times = times[:frames]
-    if times.shape[0] < 2:
-        raise ValueError(f"sequence {seq.name!r}: need at least 2 frames, got {times.shape[0]}")
+    times = frame_times(seq, config_camera, frames)
     t_imu = np.asarray(seq.imu.timestamps, np.float64)
     idx = np.clip(np.searchsorted(t_imu, times), 0, len(t_imu) - 1)
     prev = np.clip(idx - 1, 0, len(t_imu) - 1)
@@ -197,6 +211,22 @@ def prepare(seq: Sequence, config_camera: str, frames: int | None = None) -> Fra
     )  # fmt: skip
 
 
+def frame_times(seq: Sequence, config_camera: str, frames: int | None = None) -> np.ndarray:
+    """(N,) float64 timestamps of the reference camera `config_camera`, the first `frames`.
+
+    Raises:
+        ValueError: `frames` < 2 or fewer than 2 frames.
+    """
+    times = np.asarray(seq.cameras[config_camera].timestamps, np.float64)
+    if frames is not None:
+        if frames < 2:
+            raise ValueError(f"frames must be >= 2, got {frames}")
+        times = times[:frames]
+    if times.shape[0] < 2:
+        raise ValueError(f"sequence {seq.name!r}: need at least 2 frames, got {times.shape[0]}")
+    return times
+
+
 def _initial_nominal(fr: Frames) -> state.NominalState:
     return state.make_state(
         np.asarray(fr.groundtruth.positions)[0],
@@ -207,9 +237,13 @@ def _initial_nominal(fr: Frames) -> state.NominalState:
 
 def _start_pose(fr: Frames) -> se3.Pose:
     """The ground-truth body-to-world pose of frame 0."""
-    q0 = np.asarray(fr.groundtruth.quaternions)[0]
+    return _start_pose_of(fr.groundtruth)
+
+
+def _start_pose_of(groundtruth: Trajectory) -> se3.Pose:
+    q0 = np.asarray(groundtruth.quaternions)[0]
     return se3.Pose(
-        quaternion.to_matrix(jnp.asarray(q0)), jnp.asarray(np.asarray(fr.groundtruth.positions)[0])
+        quaternion.to_matrix(jnp.asarray(q0)), jnp.asarray(np.asarray(groundtruth.positions)[0])
     )
 
 
@@ -453,6 +487,27 @@ def _failed(message: str) -> dict[str, Any]:
     return {"ate": None, "rpe": None, "drift_percent": None, "status": f"failed: {message}"}
 
 
+def _absent(reason: str) -> dict[str, Any]:
+    """The entry of a method that cannot run on this sequence (`ABSENT_NO_IMU`, ...)."""
+    return {"ate": None, "rpe": None, "drift_percent": None, "status": reason}
+
+
+def _score(reference: Trajectory | None, estimate: Trajectory) -> dict[str, Any]:
+    """`evaluate`, or without a reference the `UNSCORED` entry (metrics None)."""
+    if reference is not None:
+        return evaluate(reference, estimate)
+    finite = all(np.all(np.isfinite(np.asarray(x))) for x in estimate[1:])
+    status = UNSCORED if finite else "non-finite estimate"
+    return {"ate": None, "rpe": None, "drift_percent": None, "final_error_m": None,
+            "distance_m": None, "status": status}  # fmt: skip
+
+
+def _frames_per_second(pairs: int, slots: list[VisualMeasurements]) -> float | None:
+    """Frame pairs per second of front-end + back-end time (None when nothing was timed)."""
+    seconds = sum(s.timing.get("frontend_s", 0.0) + s.timing.get("backend_s", 0.0) for s in slots)
+    return pairs / seconds if seconds > 0 else None
+
+
 def _vo_counts(slots: list[VisualMeasurements]) -> dict[str, Any]:
     out = []
     for vm in slots:
@@ -498,7 +553,8 @@ def run_sequence(
     """INS, VO and EKF for each configuration, scored against the ground truth.
 
     Args:
-        seq: a sequence with cameras, IMU and ground truth.
+        seq: a sequence with cameras, and optionally IMU and ground truth (module note: what
+            is absent gives `ABSENT_NO_IMU` / `ABSENT_NO_START` / `UNSCORED` entries).
         configs: configuration names (`CONFIGS`).
         frames: the first N frames (None: all).
         seed: RANSAC seed (the sequence's own seed is part of `seq`).
@@ -513,8 +569,13 @@ def run_sequence(
     Returns:
         `{"sequence", "seed", "frames", "results": {config: {"ins"|"vo"|"ekf": {"ate",
         "rpe", "drift_percent", "status", ...}}}, "trajectories": {config: {method:
-        Trajectory}}, "groundtruth": Trajectory, "timing": {config: {...}}, "input_errors":
-        {config: message}}`; the first four keys are JSON-able. A configuration that raises is
+        Trajectory}} (only the methods that ran), "groundtruth": Trajectory or None, "timing":
+        {config: {"frontend_s", "backend_s", "measure_wall_s", "vo_chain_s", "ekf_s",
+        "frames_per_second"}}, "input_errors": {config: message}}`; the first four keys are
+        JSON-able. `frames_per_second` is the VO's frame pairs per second of front-end +
+        back-end time (both modalities' for "union"; None with `measure`); it includes the
+        back-end's compilation on its first call in a process (the msjax compile cache makes a
+        second `msjax run` compile little). A configuration that raises is
         recorded as `"status": "failed: <message>"` for VO and EKF (INS does not depend on it)
         and the others go on; when what it raised is an `InputError` (bad input, e.g. an image
         that cannot be decoded) its one-line message is also in `input_errors`.
@@ -524,10 +585,27 @@ def run_sequence(
         if c not in CONFIGS:
             raise ValueError(f"unknown configuration {c!r}; valid: {', '.join(CONFIGS)}")
     reference = reference_camera(seq, "visible" if "visible" in seq.stereo_pairs else configs[0])
-    fr = prepare(seq, reference, frames)
-    n = len(fr.times)
-    ins_traj = integrate_ins(fr)
-    ins_entry = evaluate(fr.groundtruth, ins_traj)
+    absent = (
+        ABSENT_NO_IMU if seq.imu is None
+        else ABSENT_NO_START if seq.groundtruth is None else None
+    )  # fmt: skip
+    fr: Frames | None = None
+    ins_traj: Trajectory | None = None
+    groundtruth: Trajectory | None
+    if absent is None:
+        fr = prepare(seq, reference, frames)
+        times, groundtruth = fr.times, fr.groundtruth
+        ins_traj = integrate_ins(fr)
+        ins_entry = evaluate(fr.groundtruth, ins_traj)
+        start = _start_pose(fr)
+    else:  # VO only: the frames are the reference camera's times; no GT: start at identity
+        times = frame_times(seq, reference, frames)
+        groundtruth = (
+            None if seq.groundtruth is None else _interpolate_groundtruth(seq, times)[0]
+        )  # fmt: skip
+        ins_entry = _absent(absent)
+        start = se3.identity() if groundtruth is None else _start_pose_of(groundtruth)
+    n = len(times)
     gate = float(metrics.chi2_ppf(gate_probability, 6.0))
     cache: dict[str, VisualMeasurements] = {}
 
@@ -545,10 +623,10 @@ def run_sequence(
 
     results: dict[str, Any] = {}
     trajectories: dict[str, dict[str, Trajectory]] = {}
-    timing: dict[str, dict[str, float]] = {}
+    timing: dict[str, dict[str, float | None]] = {}
     input_errors: dict[str, str] = {}
     for config in configs:
-        trajectories[config] = {"ins": ins_traj}
+        trajectories[config] = {} if ins_traj is None else {"ins": ins_traj}
         try:
             t0 = time.perf_counter()
             if config not in available_configs(seq):
@@ -556,26 +634,32 @@ def run_sequence(
             slots = [base("visible"), base("thermal")] if config == "union" else [base(config)]
             t1 = time.perf_counter()
             z_vo, ok_vo = fuse_vo(slots, gate)
-            start = _start_pose(fr)
             vo_poses = compose_trajectory(start, fill_constant_velocity(z_vo, ok_vo))
             vo_traj = Trajectory(
-                fr.times,
+                times,
                 np.asarray(vo_poses.translation),
                 np.asarray(quaternion.from_matrix(vo_poses.rotation)),
             )
             t2 = time.perf_counter()
-            filt = run_filter(fr, slots, model=model, gate_probability=gate_probability)
+            if fr is not None:
+                filt = run_filter(fr, slots, model=model, gate_probability=gate_probability)
+                trajectories[config].update(vo=vo_traj, ekf=filt.trajectory)
+                ekf_entry = {**evaluate(fr.groundtruth, filt.trajectory), "counts": filt.counts}
+            else:
+                assert absent is not None
+                trajectories[config].update(vo=vo_traj)
+                ekf_entry = _absent(absent)
             t3 = time.perf_counter()
-            trajectories[config].update(vo=vo_traj, ekf=filt.trajectory)
             results[config] = {
                 "ins": ins_entry,
-                "vo": {**evaluate(fr.groundtruth, vo_traj), "counts": _vo_counts(slots)},
-                "ekf": {**evaluate(fr.groundtruth, filt.trajectory), "counts": filt.counts},
+                "vo": {**_score(groundtruth, vo_traj), "counts": _vo_counts(slots)},
+                "ekf": ekf_entry,
             }
             timing[config] = {
                 "frontend_s": sum(s.timing.get("frontend_s", 0.0) for s in slots),
                 "backend_s": sum(s.timing.get("backend_s", 0.0) for s in slots),
                 "measure_wall_s": t1 - t0, "vo_chain_s": t2 - t1, "ekf_s": t3 - t2,
+                "frames_per_second": _frames_per_second(n - 1, slots),
             }  # fmt: skip
         except Exception as e:  # one configuration failing must not stop the others (§15)
             message = f"{type(e).__name__}: {e}"
@@ -588,7 +672,7 @@ def run_sequence(
         "frames": int(n),
         "results": results,
         "trajectories": trajectories,
-        "groundtruth": fr.groundtruth,
+        "groundtruth": groundtruth,
         "timing": timing,
         "input_errors": input_errors,
     }

@@ -9,6 +9,13 @@ no frame pair measured in any modality slot; EKF: no VO measurement accepted, so
 INS alone) says so: its status becomes `NO_MEASUREMENTS` in the summary and the table
 (`entry_status`), and `any_measured` is False when no configuration has a VO or EKF estimate
 from a measurement (then `msjax run` exits with code 1).
+
+A sequence without IMU or ground truth (`msjax.vio.pipeline`'s module note) gives entries whose
+status says why they are empty: `ABSENT_NO_IMU` / `ABSENT_NO_START` (INS, EKF: not run) and
+`UNSCORED` (a VO estimate without ground truth to score it against). Neither is a failure: an
+`UNSCORED` VO entry that measured pairs counts as an estimate for `any_measured`; the table
+prints "-" for the missing metrics and the status in full, the files omit what does not exist
+(no `groundtruth.tum` without ground truth, no `ins.tum` / `<config>_ekf.tum` without IMU).
 """
 
 import json
@@ -16,13 +23,16 @@ from collections.abc import Mapping
 from typing import Any
 
 from msjax.data.sequence import Trajectory
-from msjax.vio.pipeline import METHODS
+from msjax.vio.pipeline import METHODS, UNSCORED
 
 SUMMARY_KEYS = ("sequence", "seed", "frames", "results")
 """The JSON-able part of `run_sequence`'s result (the `msjax run` summary)."""
 
 NO_MEASUREMENTS = "no measurements"
 """Status of a VO / EKF entry that used no VO measurement (it is not an estimate from VO)."""
+
+ESTIMATED = ("ok", UNSCORED)
+"""Statuses of an entry that is an estimate (scored, or computed without ground truth)."""
 
 
 def _measured(method: str, entry: Mapping[str, Any]) -> int | None:
@@ -37,9 +47,9 @@ def _measured(method: str, entry: Mapping[str, Any]) -> int | None:
 
 def entry_status(method: str, entry: Mapping[str, Any]) -> str:
     """The reported status of one method's entry: the pipeline's, or `NO_MEASUREMENTS` for an
-    "ok" VO or EKF entry whose counts show that it used no measurement."""
+    estimated (`ESTIMATED`) VO or EKF entry whose counts show that it used no measurement."""
     status = entry["status"]
-    if status == "ok" and method in ("vo", "ekf") and _measured(method, entry) == 0:
+    if status in ESTIMATED and method in ("vo", "ekf") and _measured(method, entry) == 0:
         return NO_MEASUREMENTS
     return status
 
@@ -56,9 +66,10 @@ def summary(result: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def any_measured(result: Mapping[str, Any]) -> bool:
-    """Whether some configuration has a VO or EKF estimate ("ok") from measurements."""
+    """Whether some configuration has a VO or EKF estimate (`ESTIMATED`: "ok", or `UNSCORED`
+    without ground truth) from measurements."""
     return any(
-        entry_status(m, by_method[m]) == "ok"
+        entry_status(m, by_method[m]) in ESTIMATED
         for by_method in result["results"].values()
         for m in ("vo", "ekf")
         if m in by_method
@@ -78,7 +89,7 @@ def _cell(value: float | None, fmt: str) -> str:
 
 
 def _used(entry: Mapping[str, Any]) -> str:
-    """"measured/pairs" of each modality slot of a VO or EKF entry ("-" for INS)."""
+    """The "measured/pairs" of each modality slot of a VO or EKF entry ("-" for INS)."""
     slots = (entry.get("counts") or {}).get("slots")
     if not slots:
         return "-"
@@ -89,7 +100,9 @@ def format_table(result: Mapping[str, Any]) -> str:
     """One text table: rows configuration x method; ATE RMSE, RPE, drift %, VO pairs used, status.
 
     "VO used" is, per modality, how many frame pairs gave a VO measurement out of all pairs
-    (the EKF row repeats its configuration's VO count; gating is in the JSON counts).
+    (the EKF row repeats its configuration's VO count; gating is in the JSON counts). After the
+    table, when `result["timing"]` has them, one line of the VO's frame pairs per second
+    (front-end + back-end, `run_sequence`'s `frames_per_second`) per configuration.
     """
     head = ("config", "method", "ATE rmse (m)", "RPE (m/frame)", "RPE (deg/frame)", "drift %",
             "VO used", "status")  # fmt: skip
@@ -115,7 +128,14 @@ def format_table(result: Mapping[str, Any]) -> str:
         ).rstrip()
 
     title = f"{result['sequence']} (seed {result['seed']}, {result['frames']} frames)"
-    return "\n".join([title, line(head), line(["-" * w for w in widths]), *map(line, rows)])
+    table = [title, line(head), line(["-" * w for w in widths]), *map(line, rows)]
+    timing = result.get("timing") or {}
+    fps = [f"{c} {t['frames_per_second']:.2f}" for c, t in timing.items()
+           if t.get("frames_per_second") is not None]  # fmt: skip
+    if fps:
+        table.append("VO frame pairs per second (front-end + back-end, compilation included): "
+                     + ", ".join(fps))  # fmt: skip
+    return "\n".join(table)
 
 
 def write_outputs(result: Mapping[str, Any], out_dir, *, json_path=None):
@@ -126,7 +146,10 @@ def write_outputs(result: Mapping[str, Any], out_dir, *, json_path=None):
     `groundtruth.tum`, `ins.tum`, `<config>_vo.tum`,
     `<config>_ekf.tum` (`msjax.data.tum`), `<config>_top_view.png` (all methods vs ground
     truth), `<config>_errors.png` (per-axis position error against time), `top_view.png`
-    (the EKF of every configuration), `summary.json` (and a copy at `json_path`).
+    (the EKF of every configuration), `summary.json` (and a copy at `json_path`). Without
+    ground truth (`result["groundtruth"]` None) there is no `groundtruth.tum` and no
+    `<config>_errors.png`, and the top views show the estimates alone; without EKF
+    trajectories (no IMU) `top_view.png` shows every configuration's VO.
 
     Returns:
         The list of written paths.
@@ -152,8 +175,11 @@ def write_outputs(result: Mapping[str, Any], out_dir, *, json_path=None):
             plot(*args, tmp, **kwargs)
         written.append(path)
 
-    tum_out("groundtruth", gt)
-    ekfs = {}
+    if gt is not None:
+        tum_out("groundtruth", gt)
+    ref = {} if gt is None else {"ground truth": gt}
+    reference = None if gt is None else "ground truth"
+    ekfs, vos = {}, {}
     for config, trajs in result["trajectories"].items():
         if "ins" in trajs and not any(p.endswith("ins.tum") for p in written):
             tum_out("ins", trajs["ins"])
@@ -162,13 +188,19 @@ def write_outputs(result: Mapping[str, Any], out_dir, *, json_path=None):
                 tum_out(f"{config}_{method}", trajs[method])
         if "ekf" in trajs:
             ekfs[f"{config} ekf"] = trajs["ekf"]
+        if "vo" in trajs:
+            vos[f"{config} vo"] = trajs["vo"]
         ests = {m: trajs[m] for m in METHODS if m in trajs}
+        if not ests:
+            continue
         plot_out(os.path.join(out_dir, f"{config}_top_view.png"), plots.plot_top_view,
-                 {"ground truth": gt, **ests}, reference="ground truth")  # fmt: skip
-        plot_out(os.path.join(out_dir, f"{config}_errors.png"), plots.plot_axis_errors, gt, ests)
-    if ekfs:
+                 {**ref, **ests}, reference=reference)  # fmt: skip
+        if gt is not None:
+            plot_out(os.path.join(out_dir, f"{config}_errors.png"), plots.plot_axis_errors, gt,
+                     ests)  # fmt: skip
+    if ekfs or vos:
         plot_out(os.path.join(out_dir, "top_view.png"), plots.plot_top_view,
-                 {"ground truth": gt, **ekfs}, reference="ground truth")  # fmt: skip
+                 {**ref, **(ekfs or vos)}, reference=reference)  # fmt: skip
     text = summary_json(result)
     for path in [os.path.join(out_dir, "summary.json")] + ([json_path] if json_path else []):
         files.atomic_write(path, text)
