@@ -345,3 +345,50 @@ def test_run_writes_table_trajectories_plots_and_json(tmp_path, monkeypatch, cap
     from msjax.data import tum
 
     assert tum.read_tum(out / "union_ekf.tum").num_poses == 6
+
+
+def test_run_kitti_not_a_folder_or_with_euroc_is_refused(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "file.txt").write_text("x")
+    for target in (tmp_path / "file.txt", tmp_path / "nowhere"):
+        code, err = _exit(["run", "--kitti", str(target)], capsys)
+        assert code == 2 and _one_line(err) == f"msjax run: --kitti {target}: not a folder"
+    code, err = _exit(["run", "--kitti", str(tmp_path), "--euroc", str(tmp_path)], capsys)
+    assert code == 2 and "not allowed with argument" in _one_line(err)
+    # A folder that is no KITTI folder: bad input naming what is missing, before any work.
+    (tmp_path / "empty").mkdir()
+    code, err = _exit(["run", "--kitti", str(tmp_path / "empty"), "--out", str(tmp_path / "o")],
+                      capsys)  # fmt: skip
+    assert code == 2 and "no image_0/" in _one_line(err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "file.txt"]
+
+
+@pytest.mark.slow  # compiles the VO back-end (~1 min on 2 cores); 3 pairs of 1226x370 images
+def test_run_kitti_clip_vo_only(tmp_path, monkeypatch, capsys):
+    from tests.conftest import data_dir, missing_data
+
+    root = data_dir()
+    if root is None or not (root / "kitti_odometry_clip").is_dir():
+        missing_data("the KITTI odometry clip (kitti_odometry_clip)")
+    monkeypatch.setenv("MSJAX_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "out"
+    argv = ["run", "--kitti", str(root / "kitti_odometry_clip"), "--frames", "4", "--out",
+            str(out), "--quiet"]  # fmt: skip
+    assert cli.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "kitti_odometry_clip (seed 0, 4 frames)" in text
+    assert text.count("absent: no IMU") == 2 and "VO frame pairs per second" in text
+    summary = json.loads((out / "summary.json").read_text())
+    vis = summary["results"]["visible"]
+    assert set(summary["results"]) == {"visible"}
+    assert vis["ins"]["status"] == vis["ekf"]["status"] == "absent: no IMU"
+    assert vis["vo"]["status"] == "ok" and vis["vo"]["counts"]["slots"][0]["measured"] == 3
+    # ~1.2 m per frame, nearly straight: 3 pairs of real VO within 10 cm (ATE, SE(3)-aligned).
+    assert vis["vo"]["ate"]["rmse"] < 0.1
+    names = {p.name for p in out.iterdir()}
+    assert {"groundtruth.tum", "visible_vo.tum", "visible_top_view.png", "visible_errors.png",
+            "top_view.png", "summary.json"} <= names  # fmt: skip
+    assert not {"ins.tum", "visible_ekf.tum"} & names  # no IMU: no INS, no EKF
+    from msjax.data import tum
+
+    assert tum.read_tum(out / "visible_vo.tum").num_poses == 4

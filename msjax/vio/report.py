@@ -23,7 +23,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from msjax.data.sequence import Trajectory
-from msjax.vio.pipeline import METHODS, UNSCORED
+from msjax.vio.pipeline import ABSENT_NO_IMU, ABSENT_NO_START, METHODS, UNSCORED
 
 SUMMARY_KEYS = ("sequence", "seed", "frames", "results")
 """The JSON-able part of `run_sequence`'s result (the `msjax run` summary)."""
@@ -100,9 +100,10 @@ def format_table(result: Mapping[str, Any]) -> str:
     """One text table: rows configuration x method; ATE RMSE, RPE, drift %, VO pairs used, status.
 
     "VO used" is, per modality, how many frame pairs gave a VO measurement out of all pairs
-    (the EKF row repeats its configuration's VO count; gating is in the JSON counts). After the
-    table, when `result["timing"]` has them, one line of the VO's frame pairs per second
-    (front-end + back-end, `run_sequence`'s `frames_per_second`) per configuration.
+    (the EKF row repeats its configuration's VO count, "-" when the EKF is absent; gating is in
+    the JSON counts). After the table, when `result["timing"]` has them, one line of the VO's
+    frame pairs per second (front-end + back-end, `run_sequence`'s `frames_per_second`) per
+    configuration.
     """
     head = ("config", "method", "ATE rmse (m)", "RPE (m/frame)", "RPE (deg/frame)", "drift %",
             "VO used", "status")  # fmt: skip
@@ -111,7 +112,8 @@ def format_table(result: Mapping[str, Any]) -> str:
         for method in METHODS:
             r = by_method[method]
             rpe = r.get("rpe") or {}
-            used = "-" if method == "ins" else _used(by_method["vo"])
+            absent = r["status"] in (ABSENT_NO_IMU, ABSENT_NO_START)
+            used = "-" if method == "ins" or absent else _used(by_method["vo"])
             rows.append((
                 config, method, _cell(r["ate"] and r["ate"]["rmse"], ".4f"),
                 _cell(rpe.get("translation", {}).get("rmse"), ".5f"),

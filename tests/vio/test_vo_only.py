@@ -67,6 +67,9 @@ def test_no_imu_runs_the_vo_alone_from_the_groundtruth_start(sequence, truth):
     assert report.any_measured(out)
     table = report.format_table(out)
     assert table.count(pl.ABSENT_NO_IMU) == 2 and "failed" not in table
+    ins, vo, ekf = table.splitlines()[3:6]
+    assert ins.split()[-4] == ekf.split()[-4] == "-"  # "VO used" of absent rows
+    assert vo.split()[-2:] == [f"{FRAMES - 1}/{FRAMES - 1}", "ok"]
     assert "VO frame pairs per second" in table and "visible 2.00" in table
 
 
