@@ -106,10 +106,18 @@ class _Problem(NamedTuple):
     baseline: Array
     scale: Array
     kernel: Array  # int, robust.NAMES index
+    depth_sigma: Array  # (n,) relative depth std along each point's ray (0: exact point)
 
 
 def _whitened(pose: se3.Pose, p: _Problem) -> tuple[Array, Array]:
-    """Whitened residuals `e` (n, 3), zero where invalid, and the per-component validity."""
+    """Whitened residuals `e` (n, 3), zero where invalid, and the per-component validity.
+
+    With `depth_sigma` s_i > 0 the point is `X_i (1 + ε)`, ε ~ N(0, s_i²) (its depth along the
+    ray from the origin of the points' frame is uncertain), so the residual `r` has covariance
+    `σ² I + s_i² g gᵀ`, `g = ∂π(T X_i (1 + ε))/∂ε`, and is whitened by its inverse square root
+    in closed form (rank-one): `e = (r - k (a·r) a) / σ`, `a = s_i g / σ`, `q = |a|²`,
+    `k = 1 / (sqrt(1 + q) (1 + sqrt(1 + q)))`. At s_i = 0 this is `r / σ` exactly.
+    """
     fx, fy, cx, cy = p.camera
     xc = se3.transform_points(pose, p.points_w)
     z = xc[:, 2]
@@ -119,7 +127,17 @@ def _whitened(pose: se3.Pose, p: _Problem) -> tuple[Array, Array]:
     v = fy * xc[:, 1] / zs + cy
     pred = jnp.stack([u, u - fx * p.baseline / zs, v], axis=-1)
     valid = p.valid & front[:, None]
-    e = jnp.where(valid, (pred - p.observations) / p.scale, 0.0)
+    r = jnp.where(valid, pred - p.observations, 0.0)
+    # g: the pixel motion of a depth scaling of the point, w = R X the direction it moves in.
+    w = xc - pose.translation[None, :]
+    du = fx * (w[:, 0] * zs - xc[:, 0] * w[:, 2]) / (zs * zs)
+    dv = fy * (w[:, 1] * zs - xc[:, 1] * w[:, 2]) / (zs * zs)
+    g = jnp.stack([du, du + fx * p.baseline * w[:, 2] / (zs * zs), dv], axis=-1)
+    a = jnp.where(valid, (p.depth_sigma / p.scale)[:, None] * g, 0.0)
+    root = jnp.sqrt(1.0 + jnp.sum(a * a, axis=-1))
+    k = 1.0 / (root * (1.0 + root))
+    r = r - (k * jnp.sum(a * r, axis=-1))[:, None] * a
+    e = jnp.where(valid, r / p.scale, 0.0)
     return e, valid
 
 
@@ -246,6 +264,7 @@ def solve(
     scale_covariance: bool = False,
     inlier_threshold: Float[ArrayLike, ""] = 3.0,
     min_inlier_ratio: Float[ArrayLike, ""] = 0.25,
+    depth_sigma: Float[ArrayLike, " n"] | None = None,
     backend: str = "optimistix",
     throw: bool = False,
 ) -> BAResult:
@@ -280,6 +299,12 @@ def solve(
             as an inlier (3: about 99% of 2-d and 97% of 3-d Gaussian inliers).
         min_inlier_ratio: fewest inliers as a fraction of the valid points; below it (or below
             3) the status is `too_few_inliers`.
+        depth_sigma: optional (n,) relative standard deviation `σ_Z / Z` of each point's
+            depth along its ray from the origin of the points' frame (a triangulated point:
+            `σ_d / d`, its disparity's noise over its disparity). Each residual is then whitened
+            by `σ² I + s² g gᵀ` (`_whitened`), so an uncertain depth loosens the residual only
+            along the image direction a depth error moves the point: far stereo points keep
+            constraining the rotation without biasing the translation. None: exact points.
         backend: "optimistix" (default) or "jaxopt" (`jaxopt.LevenbergMarquardt`, Cholesky
             normal equations, implicit differentiation; a cross-check), static.
         throw: raise (`equinox.error_if`) when the status is not `ok`.
@@ -354,6 +379,7 @@ def solve(
         f(inlier_threshold),
         f(min_inlier_ratio),
         jnp.asarray(warm_steps, jnp.int32),
+        jnp.zeros(n, dtype) if depth_sigma is None else f(jnp.broadcast_to(depth_sigma, (n,))),
         max_steps=max_steps,
         scale_covariance=scale_covariance,
         backend=backend,
@@ -380,6 +406,7 @@ def _solve(
     inlier_threshold: Array,
     min_inlier_ratio: Array,
     warm_steps: Array,
+    depth_sigma: Array,
     *,
     max_steps: int,
     scale_covariance: bool,
@@ -410,7 +437,8 @@ def _solve(
     # Padding gets a harmless point in front of the camera so no branch ever sees NaN.
     pw = jnp.where(m[:, None], pw, jnp.asarray([0.0, 0.0, 1.0], dtype))
     obs = jnp.where(valid, obs, 0.0)
-    problem = _Problem(pose0, pw, obs, valid, camera, baseline, sigma, kernel)
+    depth_sigma = jnp.where(m & jnp.isfinite(depth_sigma), jnp.maximum(depth_sigma, 0.0), 0.0)
+    problem = _Problem(pose0, pw, obs, valid, camera, baseline, sigma, kernel, depth_sigma)
 
     # Warm start by IRLS (outside the differentiated path), then the exact robust problem
     # around it: the optimum does not depend on where the solver starts, so ImplicitAdjoint

@@ -91,6 +91,7 @@ def estimate_motion(
     max_speed: Float[ArrayLike, ""] | None = None,
     max_rate: Float[ArrayLike, ""] | None = None,
     dt: Float[ArrayLike, ""] | None = None,
+    disparity_sigma: Float[ArrayLike, ""] | None = None,
 ) -> MotionEstimate:
     """Camera motion from frame k to k+1 by P3P-RANSAC and motion-only (stereo) BA.
 
@@ -109,6 +110,12 @@ def estimate_motion(
         robust, scale: BA kernel and pixel scale (see `motion_only.solve`).
         max_speed, max_rate, dt: optional motion priors (m/s, rad/s, s); `dt` is required
             with either.
+        disparity_sigma: optional standard deviation (pixels) of the stereo disparity the
+            points at k were triangulated from (needs `baseline`). Each point's depth is then
+            uncertain by `σ_Z / Z = σ_d Z / (f_x b)` and BA whitens its residuals accordingly
+            (`motion_only.solve(depth_sigma=...)`): without it the far points' depth errors,
+            which grow as Z², enter as exact and bias the translation (on the real KITTI clip
+            the scale came out 0.4 % long). None: the points are exact (the thesis's BA).
 
     Returns:
         `MotionEstimate`; on failure identity motion, `1e6 · I` covariance and the status
@@ -128,6 +135,13 @@ def estimate_motion(
     m = jnp.asarray(mask, bool)
     n = pk.shape[0]
 
+    if disparity_sigma is not None and baseline is None:
+        raise ValueError("baseline is required with disparity_sigma")
+    depth_sigma = None
+    if disparity_sigma is not None:
+        focal_base = jnp.asarray(camera.fx, dtype) * jnp.asarray(baseline, dtype)
+        depth_sigma = jnp.asarray(disparity_sigma, dtype) * pk[:, 2] / focal_base
+
     rs = pnp_ransac(
         key, pk, px, camera, m, num_hypotheses=num_hypotheses, threshold_px=threshold_px
     )
@@ -140,10 +154,11 @@ def estimate_motion(
         obs = jnp.stack([px[:, 0], pr[:, 0], px[:, 1]], axis=-1)
         ba = motion_only.solve(
             rs.pose, pk, obs, inl, camera, stereo=True, baseline=baseline,
-            mask_right=mr & inl, robust=robust, scale=scale,
+            mask_right=mr & inl, robust=robust, scale=scale, depth_sigma=depth_sigma,
         )  # fmt: skip
     else:
-        ba = motion_only.solve(rs.pose, pk, px, inl, camera, robust=robust, scale=scale)
+        ba = motion_only.solve(rs.pose, pk, px, inl, camera, robust=robust, scale=scale,
+                               depth_sigma=depth_sigma)  # fmt: skip
 
     motion = se3.inverse(ba.pose)
     ad = adjoint(ba.pose)

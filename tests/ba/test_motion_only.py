@@ -310,3 +310,64 @@ def test_bad_arguments_raise_input_error():
         mo.solve(pose, pts, obs, mask, CAM, scale=-1.0)
     with pytest.raises(InputError, match="backend"):
         mo.solve(pose, pts, obs, mask, CAM, backend="ceres")
+
+
+def test_depth_sigma_whitening_is_the_inverse_square_root_of_the_residual_covariance():
+    """`_whitened` with depth_sigma: e = C^(-1/2) r, C = σ² I + s² g gᵀ, g the pixel motion of
+    a depth scaling of the point (by jax.jacfwd); s = 0 gives r / σ."""
+    pw, uv, z = _scene()
+    obs = np.stack([uv[:, 0], uv[:, 0] - 500.0 * BASELINE / z, uv[:, 1]], -1) + 0.7
+    sigma, s = 1.5, np.linspace(0.0, 0.2, N)
+    valid = np.ones((N, 3), bool)
+    valid[::7, 1] = False  # some points without their right pixel
+
+    def problem(ds):
+        return mo._Problem(TRUE, jnp.asarray(pw), jnp.asarray(obs), jnp.asarray(valid),
+                           tuple(jnp.asarray(c) for c in CAM), jnp.asarray(BASELINE),
+                           jnp.asarray(sigma), jnp.asarray(0), jnp.asarray(ds))  # fmt: skip
+
+    e0, _ = mo._whitened(TRUE, problem(np.zeros(N)))
+    e, _ = mo._whitened(TRUE, problem(s))
+
+    def pred(x):
+        xc = se3.transform_points(TRUE, x[None])[0]
+        u = CAM.fx * xc[0] / xc[2] + CAM.cx
+        return jnp.stack([u, u - CAM.fx * BASELINE / xc[2], CAM.fy * xc[1] / xc[2] + CAM.cy])
+
+    for i in range(N):
+        x = jnp.asarray(pw[i])
+        r = np.where(valid[i], np.asarray(pred(x)) - obs[i], 0.0)
+        np.testing.assert_allclose(np.asarray(e0[i]), r / sigma, rtol=1e-13, atol=1e-14)
+        g = jax.jacfwd(lambda eps, x=x: pred(x * (1.0 + eps)))(0.0)
+        g = np.where(valid[i], np.asarray(g), 0.0)
+        cov = sigma**2 * np.eye(3) + s[i] ** 2 * np.outer(g, g)
+        w, v = np.linalg.eigh(cov)
+        np.testing.assert_allclose(np.asarray(e[i]), v @ ((v.T @ r) / np.sqrt(w)), rtol=1e-10,
+                                   atol=1e-12)  # fmt: skip
+
+
+def test_depth_sigma_weights_uncertain_points_and_keeps_the_covariance_calibrated():
+    """Points whose depth is off by N(0, s²) relative (s = 2-12 %, growing with depth as for
+    stereo): with `depth_sigma` BA is the maximum-likelihood estimate, so its errors are
+    smaller than with exact points, and its covariance matches their spread; without it the
+    covariance is overconfident. Measured (500 draws, seed 3): error covariance trace 4.4e-5
+    with depth_sigma against 6.9e-5 without (0.64); predicted / empirical trace 1.00 with it,
+    0.49 without."""
+    pw, uv, z = _scene()
+    exact = np.stack([uv[:, 0], uv[:, 0] - 500.0 * BASELINE / z, uv[:, 1]], -1)
+    rng = np.random.default_rng(3)
+    s = 0.02 + 0.1 * (z - 3.0) / 12.0
+    # Scaled about the origin of the points' frame (in the VO: the camera at frame k).
+    noisy = pw[None] * (1.0 + s[None, :, None] * rng.normal(size=(DRAWS, N, 1)))
+    obs = exact + rng.normal(size=(DRAWS, *exact.shape))
+    mask = np.ones((DRAWS, N), bool)
+    solve = _batched(True, None)
+    start = _broadcast(TRUE, DRAWS)
+    plain = solve(start, noisy, obs, mask, CAM)
+    weighted = solve(start, noisy, obs, mask, CAM, depth_sigma=np.broadcast_to(s, (DRAWS, N)))
+    assert np.all(weighted.status == mo.BAStatus.ok)
+    err_w, err_p = _errors(weighted.pose), _errors(plain.pose)
+    emp_w, emp_p = np.trace(np.cov(err_w.T)), np.trace(np.cov(err_p.T))
+    assert emp_w < 0.75 * emp_p
+    np.testing.assert_allclose(np.trace(np.asarray(weighted.covariance).mean(0)), emp_w, rtol=0.15)
+    assert np.trace(np.asarray(plain.covariance).mean(0)) < 0.6 * emp_p
