@@ -7,9 +7,10 @@ covariance is `A⁻¹`, computed by a Cholesky solve (never an explicit inverse)
 optionally scaled by the residual variance `s² = SSE / (m - n)` (a posteriori variance factor;
 `SSE = Σ w e²` over the m valid residual rows, n parameters) when the noise level is unknown.
 
-Validity (`CovarianceStatus`): `A` is symmetric, finite, and its eigenvalues satisfy
+Validity (`CovarianceStatus`): `A` is symmetric, finite, has a positive diagonal, and the
+eigenvalues of its Jacobi scaling `D^-1/2 A D^-1/2` (`D = diag(A)`) satisfy
 `λ_min > eps · λ_max` (eps = sqrt(machine epsilon) by default, so the inverse is accurate to
-about sqrt(eps) relative); otherwise the covariance returned is `invalid_variance · I` (finite,
+about sqrt(eps) relative, whatever the units of the parameters); otherwise the covariance returned is `invalid_variance · I` (finite,
 very uncertain) with the status saying why.
 """
 
@@ -67,8 +68,16 @@ def from_information(
     amax = jnp.max(jnp.abs(a))
     symmetric = jnp.all(jnp.abs(a - a.T) <= 1e2 * jnp.finfo(dtype).eps * amax) & finite
     sym = 0.5 * (a + a.T)
-    lam = jnp.linalg.eigvalsh(sym)
-    regular = (lam[0] > eps * lam[-1]) & (lam[-1] > 0)
+    # Conditioning of the Jacobi-scaled matrix D^-1/2 A D^-1/2 (unit diagonal): Cholesky's
+    # relative accuracy is invariant to that scaling (van der Sluis 1969), so a parameter
+    # vector of mixed units (metres and radians, BA's far points) is judged by its correlations,
+    # not by its units. Unscaled, a well-posed float32 stereo VO problem at 40 m had
+    # λ_min / λ_max = 1.6e-4 < sqrt(eps32) = 3.5e-4 and was refused.
+    diag = jnp.diagonal(sym)
+    positive = jnp.all(diag > 0)
+    root = jnp.sqrt(jnp.where(positive, diag, 1.0))
+    lam = jnp.linalg.eigvalsh(sym / (root[:, None] * root[None, :]))
+    regular = positive & (lam[0] > eps * lam[-1]) & (lam[-1] > 0)
     good = symmetric & regular
     # The unused branch still runs under jit; factor the identity there so it stays finite.
     chol = jax.scipy.linalg.cho_factor(jnp.where(good, sym, eye), lower=True)

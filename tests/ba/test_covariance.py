@@ -53,3 +53,16 @@ def test_hessian_equals_gauss_newton_for_linear_residuals(rng):
     assert st_h == st_g == cv.CovarianceStatus.ok
     # Linear residuals: the Hessian is exactly JᵀJ (1e-10: float64 autodiff + Cholesky).
     np.testing.assert_allclose(cov_h, cov_g, rtol=1e-10)
+
+
+def test_conditioning_is_judged_after_jacobi_scaling():
+    """Mixed units do not make a well-posed information singular: diag(1e4, 1e8) in float32
+    (unscaled condition 1e4 > 1 / sqrt(eps32)) is valid and inverted to float32 accuracy; a
+    rank-deficient matrix stays singular whatever its scaling."""
+    a = np.diag([1e4, 1e8, 3e5]).astype(np.float32)
+    a[0, 2] = a[2, 0] = 1e4  # correlation 0.18
+    cov, st = cv.from_information(jnp.asarray(a))
+    assert st == cv.CovarianceStatus.ok
+    np.testing.assert_allclose(np.asarray(cov), np.linalg.inv(a.astype(np.float64)), rtol=1e-5)
+    b = np.array([[1e4, 1e6, 0.0], [1e6, 1e8, 0.0], [0.0, 0.0, 1.0]])  # rows 1, 2 parallel
+    assert cv.from_information(jnp.asarray(b))[1] == cv.CovarianceStatus.singular
