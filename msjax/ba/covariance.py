@@ -10,8 +10,8 @@ optionally scaled by the residual variance `s² = SSE / (m - n)` (a posteriori v
 Validity (`CovarianceStatus`): `A` is symmetric, finite, has a positive diagonal, and the
 eigenvalues of its Jacobi scaling `D^-1/2 A D^-1/2` (`D = diag(A)`) satisfy
 `λ_min > eps · λ_max` (eps = sqrt(machine epsilon) by default, so the inverse is accurate to
-about sqrt(eps) relative, whatever the units of the parameters); otherwise the covariance returned is `invalid_variance · I` (finite,
-very uncertain) with the status saying why.
+about sqrt(eps) relative, whatever the units of the parameters); otherwise the covariance
+returned is `invalid_variance · I` (finite, very uncertain) with the status saying why.
 """
 
 from collections.abc import Callable
