@@ -100,6 +100,25 @@ INITIAL_SIGMA = {
 """Initial error standard deviations of the EKF by `sequence.metadata["source"]`."""
 
 IMU_NOISE = {"msjax.data.synthetic": imu.MTI_G_710, "euroc": imu.ADIS16448}
+
+FRONTEND_OPTIONS: dict[str, dict[str, Any]] = {
+    # Real driving at 1226x370 (README, "Real images"): five times the corners of a 640x480
+    # image, bucketed over a wide grid; row correlation for stereo; a fourth pyramid level and
+    # a 2 px forward-backward check for the large image motion of near points at the borders
+    # (at 1 px the check dropped 40 % of the tracks, mostly the near ones that fix the scale);
+    # points to 80 m (far points fix the rotation).
+    "kitti": dict(capacity=1500, grid=(16, 5), stereo_matcher="ncc", levels=4,
+                  fb_threshold=2.0, max_depth=80.0),
+}  # fmt: skip
+"""`vision.Frontend` options by `sequence.metadata["source"]` when `run_sequence` gets none
+(other sources: the Frontend's defaults, tuned on the synthetic world)."""
+
+VO_OPTIONS: dict[str, dict[str, Any]] = {
+    # RANSAC at 1.5 px (the OpenCV references' threshold); BA with each point's depth
+    # uncertainty from a 0.5 px disparity noise (`stereo_vo.estimate_motion`).
+    "kitti": dict(threshold_px=1.5, disparity_sigma=0.5),
+}
+"""`stereo_vo.estimate_motion` options by data source when `run_sequence` gets none."""
 """IMU noise densities by `sequence.metadata["source"]`."""
 
 SLOTS = 2
@@ -459,25 +478,30 @@ def evaluate(reference: Trajectory, estimate: Trajectory) -> dict[str, Any]:
     Returns:
         `{"ate": {rmse, mean, median, std, min, max} (m), "rpe": {"translation": {...} (m),
         "rotation_deg": {...}}, "drift_percent": float or None (when the reference travels
-        less than 1 mm), "final_error_m", "distance_m", "status": "ok"}`; a non-finite
+        less than 1 mm), "final_error_m", "final_rotation_error_deg" (the angle of
+        `R_ref⁻¹ R_est` at the last frame), "distance_m", "status": "ok"}`; a non-finite
         estimate gives `"status": "non-finite estimate"` and None metrics.
     """
     p = np.asarray(estimate.positions, np.float64)
     q = np.asarray(estimate.quaternions, np.float64)
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
         return {"ate": None, "rpe": None, "drift_percent": None, "final_error_m": None,
-                "distance_m": None, "status": "non-finite estimate"}  # fmt: skip
+                "final_rotation_error_deg": None, "distance_m": None,
+                "status": "non-finite estimate"}  # fmt: skip
     ref_p = np.asarray(reference.positions, np.float64)
     ref_q = np.asarray(reference.quaternions, np.float64)
     pairs = metrics.rpe_pairs(ref_p, delta=1)
     ate, rpe_t, rpe_r = _metrics(ref_p, ref_q, p, q, pairs)
     distance = float(np.sum(np.linalg.norm(np.diff(ref_p, axis=0), axis=1)))
     final = float(np.linalg.norm(p[-1] - ref_p[-1]))
+    qa, qb = ref_q[-1] / np.linalg.norm(ref_q[-1]), q[-1] / np.linalg.norm(q[-1])
+    final_rotation = float(np.degrees(2.0 * np.arccos(min(1.0, abs(float(qa @ qb))))))
     return {
         "ate": _stats(ate),
         "rpe": {"translation": _stats(rpe_t), "rotation_deg": _stats(rpe_r)},
         "drift_percent": 100.0 * final / distance if distance >= 1e-3 else None,
         "final_error_m": final,
+        "final_rotation_error_deg": final_rotation,
         "distance_m": distance,
         "status": "ok",
     }
@@ -561,7 +585,8 @@ def run_sequence(
         progress: tqdm bars over frames.
         model: "relative" (default) or "absolute" EKF measurements.
         gate_probability: chi-square gate of every EKF measurement.
-        frontend_options, vo_options, min_inliers: passed to `visual_measurements`.
+        frontend_options, vo_options, min_inliers: passed to `visual_measurements`
+            (None: `FRONTEND_OPTIONS` / `VO_OPTIONS` of the data source, if any).
         measure: replaces the front-end + VO back-end: `measure(base_config)` ->
             `VisualMeasurements` (e.g. simulated VO in tests).
         workers: front-end threads (`visual_measurements`; None: one per core, at most 4).
@@ -585,6 +610,9 @@ def run_sequence(
         if c not in CONFIGS:
             raise ValueError(f"unknown configuration {c!r}; valid: {', '.join(CONFIGS)}")
     reference = reference_camera(seq, "visible" if "visible" in seq.stereo_pairs else configs[0])
+    source = str(seq.metadata.get("source", ""))
+    fe_options = FRONTEND_OPTIONS.get(source) if frontend_options is None else frontend_options
+    be_options = VO_OPTIONS.get(source) if vo_options is None else vo_options
     absent = (
         ABSENT_NO_IMU if seq.imu is None
         else ABSENT_NO_START if seq.groundtruth is None else None
@@ -616,7 +644,7 @@ def run_sequence(
             else:
                 cache[name] = visual_measurements(
                     seq, name, n, seed=seed, progress=progress,
-                    frontend_options=frontend_options, vo_options=vo_options,
+                    frontend_options=fe_options, vo_options=be_options,
                     min_inliers=min_inliers, workers=workers,
                 )  # fmt: skip
         return cache[name]

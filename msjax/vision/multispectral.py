@@ -299,7 +299,7 @@ class _Pair:
                       polarity_invariant=self.polarity)  # fmt: skip
             fl = ft.extract(f["left"], capacity=n, quality=q_l, region=region_l, **kw)
             fr = None
-            if not self.polarity:
+            if not self.polarity and o["stereo_matcher"] == "descriptor":
                 # Twice the corners on the right: corners are detected independently in the
                 # two images, and a denser right set more often holds the left corner's partner
                 # (on the synthetic visible pairs 2x raises the correct matches by a quarter).
@@ -312,6 +312,14 @@ class _Pair:
                 f["left"], f["right"], fl.points, fl.mask, window=o["ncc_window"],
                 min_disparity=fx * base / o["max_depth"], max_disparity=fx * base / o["min_depth"],
                 min_score=o["ncc_score"], absolute=True,
+            )  # fmt: skip
+        elif o["stereo_matcher"] == "ncc" and not f["blank"]:
+            # Row correlation of each left corner (no right corners): every textured corner
+            # gets a candidate, with a parabolic sub-pixel disparity.
+            m, _ = stereo.match_ncc(
+                f["left"], f["right"], fl.points, fl.mask, window=o["stereo_window"],
+                min_disparity=fx * base / o["max_depth"], max_disparity=fx * base / o["min_depth"],
+                min_score=o["ncc_score"],
             )  # fmt: skip
         elif fr is None:
             m = stereo.StereoMatches(np.zeros((n, 2)), np.zeros((n, 2)), np.zeros(n, bool))
@@ -359,6 +367,9 @@ class Frontend:
         ncc_window: int = 15,
         ncc_score: float = 0.7,
         destripe: bool = True,
+        stereo_matcher: str = "descriptor",
+        stereo_window: int = 7,
+        track_right: bool = True,
     ):
         """Build rectification maps and options.
 
@@ -382,6 +393,20 @@ class Frontend:
                 matches ("multispectral" pair and the "fourway" link).
             destripe: remove column fixed-pattern noise from thermal images before
                 normalising them (`thermal.destripe`).
+            stereo_matcher: how a same-band pair is matched: "descriptor" (the thesis's:
+                corners detected in both images, 128-d descriptors matched in the epipolar
+                band, then refined by KLT) or "ncc" (each left corner correlated along its row
+                of the right image, `stereo.match_ncc` with `stereo_window` and `ncc_score`).
+                On the real KITTI clip the descriptor matcher pairs a third of the left
+                corners (corners detected independently in two real images rarely coincide)
+                and its KLT refinement underestimates small disparities by ~1 % (a 21- or
+                11-pixel window straddles depth edges); "ncc" pairs about half, within 0.3 %
+                of StereoSGBM's disparity (README, "Real images").
+            stereo_window: odd window width of the "ncc" stereo matcher, pixels.
+            track_right: also track the right image's points into frame k+1 for stereo BA
+                (`pixels_right`); False: `mask_right` is all False and BA uses the left
+                pixels at k+1 only (the depth then comes from frame k's stereo alone, whose
+                uncertainty `stereo_vo.estimate_motion(disparity_sigma=...)` can weigh).
         """
         if not isinstance(sequence, Sequence):
             raise ValueError(
@@ -401,6 +426,10 @@ class Frontend:
                 )
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
+        if stereo_matcher not in ("descriptor", "ncc"):
+            raise ValueError(
+                f"stereo_matcher must be 'descriptor' or 'ncc', got {stereo_matcher!r}"
+            )
         if thermal_method not in ("agc", "clahe"):
             raise ValueError(f"thermal_method must be 'agc' or 'clahe', got {thermal_method!r}")
         self.config = config
@@ -412,6 +441,8 @@ class Frontend:
             band=band, ratio=ratio, window=window, levels=levels, fb_threshold=fb_threshold,
             min_depth=min_depth, max_depth=max_depth, thermal_method=thermal_method,
             ncc_window=int(ncc_window), ncc_score=float(ncc_score), destripe=bool(destripe),
+            stereo_matcher=stereo_matcher, stereo_window=int(stereo_window),
+            track_right=bool(track_right),
         )  # fmt: skip
         self._link: dict[str, Any] = dict(
             link_radius=link_radius, window=int(ncc_window), min_score=ncc_score
@@ -489,13 +520,16 @@ class Frontend:
         counts["tracked"] = int(np.count_nonzero(ok))
         if counts["tracked"] == 0:
             return self._empty(FrontendStatus.TRACKING_FAILED, counts)
-        pix_r, ok_r = tracking.track(
-            f0["right"], f1["right"], m.right, ok, window=o["window"],
-            levels=o["levels"], fb_threshold=o["fb_threshold"],
-        )  # fmt: skip
-        # The right track must stay on the epipolar line of the left track, in front.
-        ok_r &= np.abs(pix_r[:, 1] - pix[:, 1]) < o["band"]
-        ok_r &= pix[:, 0] - pix_r[:, 0] > 0.0
+        if o["track_right"]:
+            pix_r, ok_r = tracking.track(
+                f0["right"], f1["right"], m.right, ok, window=o["window"],
+                levels=o["levels"], fb_threshold=o["fb_threshold"],
+            )  # fmt: skip
+            # The right track must stay on the epipolar line of the left track, in front.
+            ok_r &= np.abs(pix_r[:, 1] - pix[:, 1]) < o["band"]
+            ok_r &= pix[:, 0] - pix_r[:, 0] > 0.0
+        else:
+            pix_r, ok_r = np.zeros_like(pix), np.zeros_like(ok)
         counts["tracked_right"] = int(np.count_nonzero(ok_r))
         counts["valid"] = counts["tracked"]
         pts = np.where(ok[:, None], f0["points"], 0.0)
