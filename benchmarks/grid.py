@@ -7,7 +7,9 @@ and union (`msjax.vio.pipeline`). Prints a markdown table of the ATE RMSE (m, SE
 per configuration and method, averaged over the four trajectories of each class and round, and
 checks issue 5's acceptance:
 
-1. every configuration runs to the end (status ok for INS, VO and EKF) on every sequence;
+1. every configuration runs to the end (status ok for INS, VO and EKF) on every sequence; a VO
+   and EKF that ran but were given no VO measurement (`msjax.vio.report.NO_MEASUREMENTS`, e.g. a
+   VO that reported `inconsistent_with_gyro` for every pair) ran to the end and say so;
 2. on `*-none-*` sequences, EKF ATE < min(VO ATE, INS ATE) (per sequence and configuration);
    where the configuration's VO measured no pair at all (its status counts say why, e.g.
    `inconsistent_with_gyro`, `msjax.vio.visual.GYRO_CONSISTENCY`), the EKF must fall back to the
@@ -87,7 +89,7 @@ def checks(per_sequence: dict) -> dict:
     """The three acceptance checks (module docstring), with the offending cases listed."""
     not_ok = [(s, c, m, r["results"][c][m]["status"]) for s, r in per_sequence.items()
               for c in r["results"] for m in pipeline.METHODS
-              if r["results"][c][m]["status"] != "ok"]  # fmt: skip
+              if r["results"][c][m]["status"] not in ("ok", report.NO_MEASUREMENTS)]  # fmt: skip
     ekf_not_best, fell_back = [], []
     for s, r in per_sequence.items():
         if _class_of(s).startswith("none-"):
