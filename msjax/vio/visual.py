@@ -235,16 +235,27 @@ def gyro_rotations(
     f = np.asarray(frame_times, np.float64)
     if t.ndim != 1 or w.shape != (t.shape[0], 3):
         raise ValueError(f"gyro must be (n, 3) for n = {t.shape} imu_times, got {w.shape}")
-    ends = np.append(t[1:], t[-1])
-    out = np.broadcast_to(np.eye(3), (max(f.shape[0] - 1, 0), 3, 3)).copy()
-    for k in range(f.shape[0] - 1):
-        dt = np.clip(np.minimum(ends, f[k + 1]) - np.maximum(t, f[k]), 0.0, None)
-        use = dt > 0
-        if not use.any():
-            continue
-        steps = np.asarray(so3.exp(w[use] * dt[use][:, None]))
+    m = max(f.shape[0] - 1, 0)
+    out = np.broadcast_to(np.eye(3), (m, 3, 3)).copy()
+    if m == 0 or t.shape[0] < 2:
+        return out
+    # Pieces between consecutive breakpoints (IMU and frame times) inside the IMU's coverage
+    # [t_0, t_{n-1}): each turns at its sample's rate; one `so3.exp` call for all of them.
+    cuts = np.union1d(t, f)
+    cuts = cuts[(cuts >= t[0]) & (cuts <= t[-1])]
+    a, b = cuts[:-1], cuts[1:]
+    sample = np.searchsorted(t, a, side="right") - 1
+    frame = np.searchsorted(f, a, side="right") - 1
+    keep = (frame >= 0) & (frame < m) & (b > a)
+    if not keep.any():
+        return out
+    sample, frame, dt = sample[keep], frame[keep], (b - a)[keep]
+    steps = np.asarray(so3.exp(jnp.asarray(w[sample] * dt[:, None])))
+    starts = np.searchsorted(frame, np.arange(m), side="left")
+    stops = np.searchsorted(frame, np.arange(m), side="right")
+    for k in range(m):
         r = np.eye(3)
-        for step in steps:
+        for step in steps[starts[k] : stops[k]]:
             r = r @ step
         out[k] = r
     return out
