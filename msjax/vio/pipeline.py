@@ -523,7 +523,7 @@ def _score(reference: Trajectory | None, estimate: Trajectory) -> dict[str, Any]
     finite = all(np.all(np.isfinite(np.asarray(x))) for x in estimate[1:])
     status = UNSCORED if finite else "non-finite estimate"
     return {"ate": None, "rpe": None, "drift_percent": None, "final_error_m": None,
-            "distance_m": None, "status": status}  # fmt: skip
+            "final_rotation_error_deg": None, "distance_m": None, "status": status}  # fmt: skip
 
 
 def _frames_per_second(pairs: int, slots: list[VisualMeasurements]) -> float | None:

@@ -30,11 +30,12 @@ def _sgbm(left, right):
 def test_ncc_stereo_matches_sgbm_on_real_frames():
     """Row correlation pairs more left corners than descriptor matching and agrees with SGBM.
 
-    Measured on frames 0, 25, 50 (1500 corners, grid 16x5): "ncc" pairs 52 % of the corners
-    (the descriptor matcher 33 %), and its disparity differs from SGBM's (at the nearest pixel,
-    where SGBM has one and the two agree to 2 px) by a median 0.3 % and 0.02 px. The KLT
-    refinement of descriptor matches sits 0.5-1 % below SGBM at disparities under 20 px.
-    Bounds: at least 40 % paired, median relative difference within 0.5 %.
+    Measured on frames 0, 25, 50 (1500 corners, grid 16x5): "ncc" pairs 49-55 % of the corners
+    (the descriptor matcher with its KLT refinement 25-31 %), and its disparity differs from
+    SGBM's (at the nearest pixel, where SGBM has one and the two agree to 2 px) by a median
+    +0.06 % (0.016 px); the refined descriptor matches sit 0.6-1.7 % below SGBM at disparities
+    under 20 px. Bounds: at least 40 % paired, median relative difference within 0.2 % (a
+    0.1 px bias at the median disparity of about 20 px would be 0.5 %).
     """
     seq = _clip()
     left_cam, right_cam = (seq.cameras[c] for c in seq.stereo_pairs["visible"])
@@ -53,7 +54,27 @@ def test_ncc_stereo_matches_sgbm_on_real_frames():
         assert ok.sum() > 0.8 * m.num_valid  # gross disagreement is rare
         rel.append((d[ok] - ref[ok]) / ref[ok])
     assert min(paired) >= 0.4, paired
-    assert abs(np.median(np.concatenate(rel))) < 0.005
+    assert abs(np.median(np.concatenate(rel))) < 0.002
+
+
+def test_frontend_ncc_and_left_only_tracking_on_a_real_pair():
+    """`Frontend(stereo_matcher="ncc")` pairs more corners than the descriptor matcher on a real
+    pair (measured on pair 10: 1500 corners, 780 ncc stereo matches against 431), and
+    `track_right=False` leaves the left correspondences as they are with no right pixels."""
+    from msjax import vision
+
+    seq = _clip()
+    opts = dict(capacity=1500, grid=(16, 5), max_depth=80.0)
+    ncc = vision.Frontend(seq, "visible", stereo_matcher="ncc", **opts).process(10)
+    desc = vision.Frontend(seq, "visible", **opts).process(10)
+    left = vision.Frontend(seq, "visible", stereo_matcher="ncc", track_right=False, **opts)
+    left_only = left.process(10)
+    assert ncc.status == desc.status == vision.FrontendStatus.OK
+    assert ncc.counts["stereo_matches"] > 1.4 * desc.counts["stereo_matches"]
+    assert ncc.mask_right.sum() > 0.5 * ncc.mask.sum()
+    np.testing.assert_array_equal(left_only.mask, ncc.mask)
+    np.testing.assert_array_equal(left_only.pixels, ncc.pixels)
+    assert not left_only.mask_right.any() and not left_only.pixels_right.any()
 
 
 @pytest.mark.slow
