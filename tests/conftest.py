@@ -1,12 +1,38 @@
 """Strict test configuration (STYLE.md "Tests"): float64, rank promotion raises, fixed keys."""
 
+import atexit
 import os
 import pathlib
+import shutil
+import tempfile
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+def _session_compile_cache() -> None:
+    """One persistent XLA cache for the whole test session, shared by the xdist workers.
+
+    Compilation is most of the suite's time, and the same program (estimate_motion, the ESKF
+    run, ...) is compiled by many test files, by both workers, and by every in-process
+    `msjax run`. The controller (or a run without xdist) makes a fresh folder, the workers
+    inherit it through the environment, and the controller removes it at exit, so a session
+    never reads another session's entries. A positive size limit turns on JAX's file lock
+    (the `filelock` package), so one worker never reads an entry the other is still writing.
+    """
+    root = os.environ.get("MSJAX_TEST_COMPILE_CACHE")
+    if not root:
+        root = tempfile.mkdtemp(prefix="msjax-test-xla-")
+        os.environ["MSJAX_TEST_COMPILE_CACHE"] = root
+        atexit.register(shutil.rmtree, root, ignore_errors=True)
+    jax.config.update("jax_compilation_cache_dir", root)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    jax.config.update("jax_compilation_cache_max_size", 4 * 2**30)
+
+
+_session_compile_cache()
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

@@ -32,6 +32,7 @@ def result():
                             faults=faults.FaultOptions(), **SETTINGS)  # fmt: skip
 
 
+@pytest.mark.slow  # the fault study (module fixture): ~40 s of runs and compiles
 def test_report_has_one_row_per_class_with_counts(result):
     assert isinstance(result, faults.FaultStudyResult)
     print("\n" + result.table())
@@ -50,6 +51,7 @@ def test_report_has_one_row_per_class_with_counts(result):
     assert len(result.table().splitlines()) == 1 + len(faults.CLASSES)
 
 
+@pytest.mark.slow  # the fault study
 def test_faults_are_handled(result):
     by = {r.name: r for r in result.reports}
     for r in result.reports:
@@ -68,6 +70,7 @@ def test_faults_are_handled(result):
     assert by["all"].gated is not None and by["all"].gated >= 0.95
 
 
+@pytest.mark.slow  # the fault study
 def test_command_matches_study_and_is_deterministic(result, tmp_path):
     out = tmp_path / "faults.json"
     args = _parser().parse_args([

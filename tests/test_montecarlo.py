@@ -52,13 +52,19 @@ def test_command_writes_json_and_plots(relative_report):
     assert len(report["curves"]["anees"]) == 100
 
 
-def test_consistency_relative_inside_band_absolute_overconfident(relative_report):
+def test_consistency_relative_inside_band(relative_report):
     report, _ = relative_report
     lo, hi = report["anees_band"]
     # Bar-Shalom's 95% band of the ANEES of 200 consistent runs (chi2(1200) / 200): the
     # time-average of the per-step ANEES must lie inside (acceptance criterion).
     assert lo < report["anees"] < hi, report["anees"]
     assert report["status_counts"]["nees_invalid"] == 0
+
+
+@pytest.mark.slow  # ~20 s: a second study of 200 runs, in absolute mode
+def test_consistency_absolute_overconfident(relative_report):
+    report, _ = relative_report
+    lo, hi = report["anees_band"]
     absolute = montecarlo.study(
         jax.random.key(0), num_runs=200, mode="absolute", progress=False, **SETTINGS
     )

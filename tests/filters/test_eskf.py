@@ -400,9 +400,15 @@ RUNS = 50  # Monte-Carlo runs of the consistency test; the vmap and grad tests r
 
 
 @functools.cache
+def monte_carlo_inputs():
+    """The 50 seeded runs' inputs and initial states (computed once)."""
+    return MC_INPUTS(jax.random.split(jax.random.key(0), RUNS), imu.ADIS16448)
+
+
+@functools.cache
 def monte_carlo():
     """The 50 seeded runs' inputs, initial states and batched outputs (computed once)."""
-    inputs, initial = MC_INPUTS(jax.random.split(jax.random.key(0), RUNS), imu.ADIS16448)
+    inputs, initial = monte_carlo_inputs()
     return inputs, initial, BATCH(ADIS, inputs, initial, OFF)
 
 
@@ -440,8 +446,9 @@ def test_consistency_anees_in_band():
     assert inside > 0.8, inside
 
 
+@pytest.mark.slow  # ~40 s: compiles the gradient of a whole filter run (as test_tuning's)
 def test_grad_matches_finite_differences():
-    inputs, initial, _ = monte_carlo()
+    inputs, initial = monte_carlo_inputs()  # the gradient needs one run, not the batch
     inputs = jax.tree_util.tree_map(lambda a: np.asarray(a[0]), inputs)
     initial = jax.tree_util.tree_map(lambda a: np.asarray(a[0]), initial)
 

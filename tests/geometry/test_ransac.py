@@ -122,6 +122,7 @@ def test_status_enumeration_messages():
     assert "valid" in RansacStatus[RansacStatus.too_few_points]
 
 
+@pytest.mark.slow  # ~25 s: the acceptance study (many seeded problems)
 def test_acceptance_50pct_outliers():
     # The acceptance bar: rotation < 0.5 deg and translation < 1% of the mean depth in > 99%
     # of 200 seeded trials (1 px noise, 50% outliers, 200 points).
@@ -239,6 +240,7 @@ def test_minimal_samples_are_distinct_valid_and_uniform():
         )
 
 
+@pytest.mark.slow  # ~20 s: the acceptance study again in float32 (its own compiles)
 def test_float32_acceptance():
     # float32 inputs give float32 outputs and still meet the acceptance bar (the bar is ~10x
     # looser than the float64 errors, so float32 rounding in P3P and GN does not matter).

@@ -98,6 +98,7 @@ def _leaves(tree):
     return jax.tree.leaves(eqx.filter(tree, eqx.is_inexact_array))
 
 
+@pytest.mark.slow  # ~25 s: a training run (README: training runs are slow)
 def test_staged_training_and_error_elimination(small_pairs, key):
     tr, va = small_pairs
     model, state = ab.make("small", key=key, resolution=RES)
