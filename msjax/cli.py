@@ -282,8 +282,18 @@ def _run(args: argparse.Namespace) -> int:
     for flag, folder in (("--euroc", args.euroc), ("--kitti", args.kitti)):
         if folder is not None and not os.path.isdir(folder):
             raise InputError(f"{flag} {folder}: not a folder")
+    params = None
+    if args.params is not None:
+        from msjax.vio import params as vio_params
+
+        if not os.path.isfile(args.params):
+            raise InputError(f"--params {args.params}: no such file")
+        try:
+            params = vio_params.load(args.params)
+        except ValueError as e:
+            raise InputError(f"--params {args.params}: {_one_line(e)}") from None
     # Outputs are checked before the work: a long run never ends with an error about them.
-    inputs = [args.euroc, args.kitti]
+    inputs = [args.euroc, args.kitti, args.params]
     files.check_output_dir(args.out, command="run", overwrite=args.overwrite, inputs=inputs)
     if args.json is not None:
         files.check_output_file(args.json, what="--json", overwrite=args.overwrite,
@@ -312,11 +322,19 @@ def _run(args: argparse.Namespace) -> int:
         )
     if configs is None:
         configs = list(pipeline.available_configs(seq))
+    if params is not None and seq.imu is None:
+        raise InputError(f"--params {args.params}: sequence {seq.name!r} has no IMU, so no "
+                         "filter runs (VO only); leave --params out")  # fmt: skip
     _persistent_compilation_cache()
-    result = pipeline.run_sequence(
-        seq, configs, frames=args.frames, seed=args.seed, progress=not args.quiet,
-        model=args.model, workers=args.workers,
-    )  # fmt: skip
+    try:
+        result = pipeline.run_sequence(
+            seq, configs, frames=args.frames, seed=args.seed, progress=not args.quiet,
+            model=args.model, workers=args.workers, params=params,
+        )  # fmt: skip
+    except ValueError as e:
+        if "has no IMU noise preset" not in str(e):
+            raise
+        raise InputError(_one_line(e)) from None
     print(report.format_table(result))
     with files.atomic_dir(args.out, command="run", overwrite=args.overwrite,
                           inputs=inputs) as tmp:  # fmt: skip
@@ -488,6 +506,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--workers", type=int_range(1, 256), default=None,
         help="front-end threads (default: one per CPU core, at most 4)",
+    )  # fmt: skip
+    p.add_argument(
+        "--params", default=None, metavar="FILE",
+        help="the filter's parameters (IMU noise, initial sigmas, VO noise scale per modality, "
+        "gate), a file of msjax.vio.params.save, e.g. the params.eqx of an earlier run "
+        "(default: the preset of the data's IMU)",
     )  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_run)

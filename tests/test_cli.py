@@ -183,6 +183,51 @@ def _fake_run(monkeypatch, measured: int):
     monkeypatch.setattr(plots, "plot_axis_errors", fake_plot)
 
 
+def test_run_params_file_reaches_the_pipeline_and_is_written(tmp_path, monkeypatch, capsys):
+    import types
+
+    from msjax.data import synthetic
+    from msjax.filters import imu
+    from msjax.vio import params as vp
+    from msjax.vio import pipeline
+
+    monkeypatch.chdir(tmp_path)
+    _fake_run(monkeypatch, measured=2)
+    seq = types.SimpleNamespace(name="fake", imu=object())  # has an IMU: the filter runs
+    monkeypatch.setattr(synthetic, "sequence", lambda *a, **k: seq)
+    fake = pipeline.run_sequence
+    given = {}
+
+    def recording(*args, **kwargs):
+        given.update(kwargs)
+        return {**fake(*args, **kwargs), "params": kwargs["params"] or mine}
+
+    monkeypatch.setattr(pipeline, "run_sequence", recording)
+    mine = vp.make(imu.ADIS16448, (0.1,) * 6, vo_variance_scale=3.0, gate_probability=0.99)
+    vp.save(tmp_path / "mine.eqx", mine)
+    # Without --params the pipeline takes its defaults; the run writes what it used.
+    assert cli.main(["run", "--config", "visible", "--quiet", "--out", "a"]) == 0
+    assert given["params"] is None and (tmp_path / "a" / "params.eqx").is_file()
+    # With --params the file's values reach run_sequence, and the output holds them again.
+    assert cli.main(["run", "--config", "visible", "--quiet", "--out", "b",
+                     "--params", "mine.eqx"]) == 0  # fmt: skip
+    assert given["params"].as_dict() == mine.as_dict()
+    assert vp.load(tmp_path / "b" / "params.eqx").as_dict() == mine.as_dict()
+    capsys.readouterr()
+    # Bad files: one line, exit 2, before any work.
+    (tmp_path / "junk.eqx").write_text("{}")
+    for path, words in (("nowhere.eqx", "no such file"), ("junk.eqx", "not an msjax checkpoint"),
+                        ("b/params.eqx", "holds the input")):  # fmt: skip
+        out = "b" if path.startswith("b/") else "c"
+        code, err = _exit(["run", "--out", out, "--params", path], capsys)
+        assert code == 2 and words in _one_line(err), err
+    assert not (tmp_path / "c").exists()
+    seq.imu = None  # VO only (a KITTI folder): no filter, so --params is refused, not ignored
+    code, err = _exit(["run", "--out", "c", "--config", "visible", "--params", "mine.eqx"],
+                      capsys)  # fmt: skip
+    assert code == 2 and "has no IMU, so no filter runs" in _one_line(err)
+
+
 def test_run_output_folder_ownership_and_no_measurements(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "msjax-out"

@@ -3,16 +3,18 @@
 Imports geometry, ba, filters, vision and data (STYLE.md "Layout"); DESIGN.md §7.
 """
 
-from msjax.vio import pipeline, report, stereo_vo, visual
+from msjax.vio import params, pipeline, report, stereo_vo, visual
+from msjax.vio.params import VioParams
 from msjax.vio.pipeline import CONFIGS, run_sequence
-from msjax.vio.stereo_vo import MotionEstimate, VOStatus, adjoint, estimate_motion
+from msjax.vio.stereo_vo import MotionEstimate, VOStatus, estimate_motion
 
 __all__ = [
     "CONFIGS",
     "MotionEstimate",
     "VOStatus",
-    "adjoint",
+    "VioParams",
     "estimate_motion",
+    "params",
     "pipeline",
     "report",
     "run_sequence",

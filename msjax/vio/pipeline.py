@@ -14,10 +14,11 @@ them against the ground truth:
   attitude and velocity at frame 0 with zero biases (the biases are unknown to a user; the EKF
   estimates them), sampled at the frames' IMU indices.
 - **EKF**: `msjax.filters.eskf.run` on the IMU samples from frame 0 to the last frame, started
-  from the same state as the INS with the initial standard deviations `INITIAL_SIGMA` (by data
-  source), the IMU noise of the data source (`imu.MTI_G_710` for `msjax.data.synthetic`,
-  `imu.ADIS16448` for EuRoC), and a chi-square gate on each measurement (probability
-  `gate_probability`, default 0.999, 6 degrees of freedom). `model="relative"` (default):
+  from the same state as the INS, with the parameters `params` (`msjax.vio.params.VioParams`:
+  the initial standard deviations, the IMU noise, each modality's VO covariance scale and the
+  chi-square gate on each measurement, probability 0.999 by default, 6 degrees of freedom;
+  by default the preset of the data source, `imu.MTI_G_710` for `msjax.data.synthetic` and
+  `imu.ADIS16448` for EuRoC). `model="relative"` (default):
   `measurements.RelativePose` by stochastic cloning, a clone at every frame and the VO motion of
   pair (k, k+1) applied at frame k+1. `model="absolute"` (the thesis's option): the chained VO
   pose as `measurements.AbsolutePose`, its covariance grown by the exact first-order
@@ -28,7 +29,7 @@ them against the ground truth:
   the EKF as two measurement slots of the same step, each gated on its own (so a modality in
   interference is gated out). Its VO trajectory uses, per pair, the information-weighted mean of
   the two body motions when both are measured and agree (chi-square test of their difference at
-  `gate_probability`), else the one with the smaller covariance trace.
+  the gate probability), else the one with the smaller covariance trace.
 
 Frame timestamps must coincide with IMU timestamps (within `TIME_TOLERANCE`), as in the synthetic
 sequences (integer nanoseconds) and EuRoC; otherwise `prepare` raises a `ValueError` naming the
@@ -62,13 +63,14 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import ArrayLike
 
 from msjax.data.sequence import Sequence, Trajectory
 from msjax.errors import InputError
 from msjax.eval import metrics
-from msjax.filters import eskf, imu, ins, measurements, state
+from msjax.filters import eskf, ins, measurements, state
 from msjax.geometry import quaternion, se3
+from msjax.vio import params as vio_params
+from msjax.vio.params import VioParams
 from msjax.vio.visual import (
     MIN_INLIERS,
     VisualMeasurements,
@@ -88,19 +90,6 @@ MODELS = ("relative", "absolute")
 TIME_TOLERANCE = 1e-6
 """Seconds: a frame timestamp must equal an IMU timestamp to within this."""
 
-INITIAL_SIGMA = {
-    # p (m), v (m/s), θ (rad), a_b (m/s²), w_b (rad/s), g (m/s²), each for its three axes.
-    # Synthetic: the start is the ground truth; biases are drawn N(0, 0.02) (accelerometer)
-    # and N(0, 1e-3) (gyro) (`synthetic.sequence`). The gyro bias prior is that distribution;
-    # the accelerometer's is two standard deviations (README, "EKF initial uncertainty").
-    "msjax.data.synthetic": (1e-3, 0.05, 1e-3, 0.04, 1e-3, 0.0),
-    # EuRoC: ADIS16448 gyro biases of up to ~0.08 rad/s (V1_02 ground truth).
-    "euroc": (1e-3, 0.05, 1e-3, 0.1, 0.1, 0.0),
-}
-"""Initial error standard deviations of the EKF by `sequence.metadata["source"]`."""
-
-IMU_NOISE = {"msjax.data.synthetic": imu.MTI_G_710, "euroc": imu.ADIS16448}
-
 FRONTEND_OPTIONS: dict[str, dict[str, Any]] = {
     # Real driving at 1226x370 (README, "Real images"): five times the corners of a 640x480
     # image, bucketed over a wide grid; row correlation for stereo; a fourth pyramid level and
@@ -119,7 +108,6 @@ VO_OPTIONS: dict[str, dict[str, Any]] = {
     "kitti": dict(threshold_px=1.5, disparity_sigma=0.5),
 }
 """`stereo_vo.estimate_motion` options by data source when `run_sequence` gets none."""
-"""IMU noise densities by `sequence.metadata["source"]`."""
 
 SLOTS = 2
 """Measurement slots of the EKF per frame step (two: "union" = visible + thermal)."""
@@ -360,29 +348,22 @@ def run_filter(
     slots: list[VisualMeasurements],
     *,
     model: str = "relative",
-    gate_probability: float = 0.999,
-    noise: imu.ImuNoise | None = None,
-    initial_sigma: ArrayLike | None = None,
+    params: VioParams | None = None,
 ) -> FilterResult:
     """The ESKF on the IMU with one measurement slot per VO source (module docstring).
 
     Args:
         fr: `prepare`d frames.
-        slots: one `VisualMeasurements` per slot (two for "union").
+        slots: one `VisualMeasurements` per slot (two for "union"), their covariances as the
+            EKF is to take them (`scale_measurements` applies `params.vo_variance_scale`).
         model: "relative" (cloning, default) or "absolute" (chained VO pose).
-        gate_probability: chi-square gate probability per measurement.
-        noise: IMU noise densities (default by data source, `IMU_NOISE`).
-        initial_sigma: six standard deviations (p, v, θ, a_b, w_b, g) (default `INITIAL_SIGMA`).
+        params: IMU noise, initial standard deviations and gate (`msjax.vio.params`; None:
+            the defaults of the frames' data source, `params.for_source`).
     """
     if model not in MODELS:
         raise ValueError(f"model must be one of {MODELS}, got {model!r}")
-    noise = _imu_noise(fr.source) if noise is None else noise
-    sig = np.asarray(
-        INITIAL_SIGMA.get(fr.source, INITIAL_SIGMA["euroc"]) if initial_sigma is None
-        else initial_sigma, np.float64,
-    )  # fmt: skip
-    if sig.shape != (6,):
-        raise ValueError(f"initial_sigma must have 6 values, got {sig.shape}")
+    params = vio_params.for_source(fr.source) if params is None else params
+    sig = np.asarray(params.initial_sigma(), np.float64)
     local = fr.imu_index - fr.imu_index[0]
     steps = local[1:] - 1  # step after which frame j + 1 is reached
     if not 1 <= len(slots) <= SLOTS:
@@ -418,9 +399,8 @@ def run_filter(
         clone_after=clone, slots=s,
     )  # fmt: skip
     initial = _INITIAL_STATE(_initial_nominal(fr), np.repeat(sig, 3))
-    gate = np.asarray(metrics.chi2_ppf(gate_probability, 6.0))
-    params = eskf.NoiseParams.from_imu_noise(noise)
-    out = _ekf(model)(params, _pad_inputs(inputs), initial, gate)
+    gate = np.asarray(metrics.chi2_ppf(params.gate_probability, 6.0))
+    out = _ekf(model)(params.imu_noise, _pad_inputs(inputs), initial, gate)
     pos = np.concatenate([np.asarray(initial.nominal.position)[None],
                           np.asarray(out.states.position)[steps]])  # fmt: skip
     quat = np.concatenate([np.asarray(initial.nominal.quaternion)[None],
@@ -444,13 +424,10 @@ def run_filter(
     return FilterResult(Trajectory(fr.times, pos, quat), counts, out)
 
 
-def _imu_noise(source: str) -> imu.ImuNoise:
-    if source not in IMU_NOISE:
-        raise ValueError(
-            f"no IMU noise preset for data source {source!r} (known: {sorted(IMU_NOISE)}); "
-            "pass noise="
-        )
-    return IMU_NOISE[source]
+def scale_measurements(vm: VisualMeasurements, params: VioParams, modality: str):
+    """`vm` with its covariances times the modality's `params.vo_variance_scale` factor."""
+    factor = float(np.asarray(params.vo_scale(modality)))
+    return vm if factor == 1.0 else vm._replace(z_cov=np.asarray(vm.z_cov) * factor)
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -567,7 +544,7 @@ def run_sequence(
     seed: int = 0,
     progress: bool = True,
     model: str = "relative",
-    gate_probability: float = 0.999,
+    params: VioParams | None = None,
     frontend_options: Mapping[str, Any] | None = None,
     vo_options: Mapping[str, Any] | None = None,
     min_inliers: int = MIN_INLIERS,
@@ -584,7 +561,9 @@ def run_sequence(
         seed: RANSAC seed (the sequence's own seed is part of `seq`).
         progress: tqdm bars over frames.
         model: "relative" (default) or "absolute" EKF measurements.
-        gate_probability: chi-square gate of every EKF measurement.
+        params: the filter's parameters (`msjax.vio.params.VioParams`: IMU noise, initial
+            standard deviations, VO covariance scale per modality, gate; None: the defaults of
+            the sequence's data source, `params.for_sequence`, needed only with an IMU).
         frontend_options, vo_options, min_inliers: passed to `visual_measurements`
             (None: `FRONTEND_OPTIONS` / `VO_OPTIONS` of the data source, if any).
         measure: replaces the front-end + VO back-end: `measure(base_config)` ->
@@ -634,7 +613,14 @@ def run_sequence(
         ins_entry = _absent(absent)
         start = se3.identity() if groundtruth is None else _start_pose_of(groundtruth)
     n = len(times)
-    gate = float(metrics.chi2_ppf(gate_probability, 6.0))
+    if params is not None and not isinstance(params, VioParams):
+        raise TypeError(f"params must be a msjax.vio.params.VioParams, got {type(params).__name__}")
+    if params is None and seq.imu is not None:
+        # The defaults, needed where the filter runs (an IMU); a source without a preset stops
+        # here with what to pass, before any work (not per configuration, deep inside).
+        params = vio_params.for_sequence(seq)
+    gate_p = vio_params.GATE_PROBABILITY if params is None else params.gate_probability
+    gate = float(metrics.chi2_ppf(gate_p, 6.0))
     cache: dict[str, VisualMeasurements] = {}
 
     def base(name: str) -> VisualMeasurements:
@@ -659,7 +645,9 @@ def run_sequence(
             t0 = time.perf_counter()
             if config not in available_configs(seq):
                 raise ValueError(f"sequence {seq.name!r} has no cameras for {config!r}")
-            slots = [base("visible"), base("thermal")] if config == "union" else [base(config)]
+            names = ["visible", "thermal"] if config == "union" else [config]
+            slots = [base(m) if params is None else scale_measurements(base(m), params, m)
+                     for m in names]  # fmt: skip
             t1 = time.perf_counter()
             z_vo, ok_vo = fuse_vo(slots, gate)
             vo_poses = compose_trajectory(start, fill_constant_velocity(z_vo, ok_vo))
@@ -670,7 +658,7 @@ def run_sequence(
             )
             t2 = time.perf_counter()
             if fr is not None:
-                filt = run_filter(fr, slots, model=model, gate_probability=gate_probability)
+                filt = run_filter(fr, slots, model=model, params=params)
                 trajectories[config].update(vo=vo_traj, ekf=filt.trajectory)
                 ekf_entry = {**evaluate(fr.groundtruth, filt.trajectory), "counts": filt.counts}
             else:
@@ -701,6 +689,7 @@ def run_sequence(
         "results": results,
         "trajectories": trajectories,
         "groundtruth": groundtruth,
+        "params": params,
         "timing": timing,
         "input_errors": input_errors,
     }

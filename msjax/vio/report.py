@@ -27,6 +27,8 @@ from msjax.vio.pipeline import ABSENT_NO_IMU, ABSENT_NO_START, METHODS, UNSCORED
 
 SUMMARY_KEYS = ("sequence", "seed", "frames", "results")
 """The JSON-able part of `run_sequence`'s result (the `msjax run` summary)."""
+PARAMS_FILE = "params.eqx"
+"""The file of `write_outputs` holding the run's filter parameters (`msjax.vio.params.save`)."""
 
 NO_MEASUREMENTS = "no measurements"
 """Status of a VO / EKF entry that used no VO measurement (it is not an estimate from VO)."""
@@ -148,7 +150,8 @@ def write_outputs(result: Mapping[str, Any], out_dir, *, json_path=None):
     `groundtruth.tum`, `ins.tum`, `<config>_vo.tum`,
     `<config>_ekf.tum` (`msjax.data.tum`), `<config>_top_view.png` (all methods vs ground
     truth), `<config>_errors.png` (per-axis position error against time), `top_view.png`
-    (the EKF of every configuration), `summary.json` (and a copy at `json_path`). Without
+    (the EKF of every configuration), `PARAMS_FILE` (the filter's `VioParams`, when the run
+    had an IMU; `msjax.vio.params.load`), `summary.json` (and a copy at `json_path`). Without
     ground truth (`result["groundtruth"]` None) there is no `groundtruth.tum` and no
     `<config>_errors.png`, and the top views show the estimates alone; without EKF
     trajectories (no IMU) `top_view.png` shows every configuration's VO.
@@ -203,6 +206,10 @@ def write_outputs(result: Mapping[str, Any], out_dir, *, json_path=None):
     if ekfs or vos:
         plot_out(os.path.join(out_dir, "top_view.png"), plots.plot_top_view,
                  {**ref, **(ekfs or vos)}, reference=reference)  # fmt: skip
+    if result.get("params") is not None:  # the filter's parameters, for `msjax run --params`
+        from msjax.vio import params as vio_params
+
+        written.append(str(vio_params.save(os.path.join(out_dir, PARAMS_FILE), result["params"])))
     text = summary_json(result)
     for path in [os.path.join(out_dir, "summary.json")] + ([json_path] if json_path else []):
         files.atomic_write(path, text)

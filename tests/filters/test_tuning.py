@@ -52,7 +52,7 @@ def test_trajectory_gradient_matches_central_differences():
 
 
 @pytest.mark.slow  # ~2-3 min: compiles and runs an L-BFGS fit through the filter
-def test_fit_recovers_all_four_densities_from_10x_off():
+def test_fit_recovers_all_four_densities_from_10x_off(tmp_path):
     training = _runs(0, 8, 30.0, NOISE_WALK)
     held_out = _runs(1, 8, 30.0, NOISE_WALK)
     ten = math.log(10.0)
@@ -70,6 +70,14 @@ def test_fit_recovers_all_four_densities_from_10x_off():
     # simulator's parameters.
     assert float(fitted["nll"]) < float(initial["nll"])
     assert float(fitted["nll"]) < float(truth["nll"]) + 0.02
+    # The fit goes back into the pipeline's parameters (`run_sequence(params=)`, `msjax run
+    # --params FILE`) unchanged, through the parameter file.
+    from msjax.vio import params as vp
+
+    vio = vp.make(imu.MTI_G_710, (0.1,) * 6).replace(imu_noise=params)
+    back = vp.load(vp.save(tmp_path / "fitted.eqx", vio))
+    for a, b in zip(back.imu_noise, params, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 @pytest.mark.slow  # ~90 s: compiles a Hessian through the filter

@@ -100,6 +100,46 @@ def test_simulated_vo_through_every_method_with_gating_skips_and_a_failure(sim_s
     assert ate["union"]["ekf"] < ate["thermal"]["ekf"]
 
 
+def test_params_route_changes_the_filter_and_defaults_are_the_preset(sim_sequence):
+    from msjax.filters import eskf
+    from msjax.vio import params as vp
+
+    fr = pl.prepare(sim_sequence, "visible_left")
+
+    def measure(config):
+        return _simulated_vo(fr, 1)
+
+    def ekf(params):
+        out = pl.run_sequence(sim_sequence, ["visible"], measure=measure, progress=False,
+                              params=params)  # fmt: skip
+        return out, np.asarray(out["trajectories"]["visible"]["ekf"].positions)
+
+    default_out, default = ekf(None)
+    preset = vp.for_sequence(sim_sequence)
+    assert default_out["params"] is not None
+    np.testing.assert_array_equal(ekf(preset)[1], default)  # None is the preset, exactly
+    # The VO scale reaches the filter: 100x the VO variance is the same as giving the EKF the
+    # scaled covariances directly, and moves the estimate.
+    loose = preset.replace(vo_variance_scale={"visible": 100.0})
+    scaled = _simulated_vo(fr, 1)
+    scaled = scaled._replace(z_cov=scaled.z_cov * 100.0)
+    direct = np.asarray(pl.run_filter(fr, [scaled], params=preset).trajectory.positions)
+    np.testing.assert_allclose(ekf(loose)[1], direct, rtol=0, atol=1e-12)
+    assert np.max(np.abs(direct - default)) > 1e-4
+    # The IMU noise reaches it too: log densities (what `tuning.fit` returns) 10x larger.
+    logs = eskf.NoiseParams(*(x + np.log(10.0) for x in preset.imu_noise))
+    noisy = preset.replace(imu_noise=logs)
+    assert np.max(np.abs(ekf(noisy)[1] - default)) > 1e-4
+    # A sequence whose data source has no preset: one clear error before any work, naming
+    # what to pass; with the parameters given it runs.
+    other = dataclasses.replace(sim_sequence, metadata={**sim_sequence.metadata,
+                                                        "source": "my-rig"})  # fmt: skip
+    with pytest.raises(ValueError, match=r"'my-rig' has no IMU noise preset.*params="):
+        pl.run_sequence(other, ["visible"], measure=measure, progress=False)
+    with pytest.raises(TypeError, match="VioParams"):
+        pl.run_sequence(sim_sequence, ["visible"], measure=measure, params={"gate": 0.9})
+
+
 def test_prepare_rejects_frames_off_the_imu_grid(sim_sequence):
     cam = sim_sequence.cameras["visible_left"]
     shifted = dataclasses.replace(cam, timestamps=cam.timestamps + 0.0021)
