@@ -55,7 +55,7 @@ from msjax.data import synthetic, trajectories
 from msjax.errors import InputError
 from msjax.eval import metrics
 from msjax.filters import eskf, imu, measurements, state
-from msjax.geometry import quaternion, so3
+from msjax.geometry import quaternion, se3, so3
 
 MODES = ("relative", "absolute")
 
@@ -170,15 +170,6 @@ def _scenario(
     return scen, jnp.asarray(t, dtype)
 
 
-def _compose_covariance(cov: Array, r_prev: Array, dp: Array, dr: Array, rel_cov: Array) -> Array:
-    """First-order covariance of `T_prev · ΔT` in the `[δp world, δθ right]` convention."""
-    eye = jnp.eye(3, dtype=cov.dtype)
-    zero = jnp.zeros((3, 3), cov.dtype)
-    j = jnp.block([[eye, -r_prev @ so3.hat(dp)], [zero, dr.T]])
-    jn = jnp.block([[r_prev, zero], [zero, eye]])
-    return j @ cov @ j.T + jn @ rel_cov @ jn.T
-
-
 def _simulate_one(key: Array, scen: _Scenario, mode: str, model_dim: int):
     """Inputs, initial filter state and true biases of one run (pure, vmapped by the callers)."""
     k_imu, k_init, k_vo = jax.random.split(key, 3)
@@ -216,7 +207,7 @@ def _simulate_one(key: Array, scen: _Scenario, mode: str, model_dim: int):
         def chain(carry, x):
             r, p, cov = carry
             dp_k, dr_k = x
-            cov = _compose_covariance(cov, r, dp_k, dr_k, rel_cov)
+            cov = se3.compose_covariance(cov, r, dp_k, dr_k, rel_cov)
             p = p + r @ dp_k
             r = r @ dr_k
             return (r, p, cov), (p, so3.log(r), cov)

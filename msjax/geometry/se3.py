@@ -104,6 +104,50 @@ def relative(a: Pose, b: Pose) -> Pose:
     return compose(inverse(a), b)
 
 
+def adjoint(pose: Pose) -> Float[Array, "*b 6 6"]:
+    """`Ad_T = [[R, [t]x R], [0, R]]` on `[rho, phi]`: `T Exp(ξ) T⁻¹ = Exp(Ad_T ξ)`."""
+    pose = _checked(pose)
+    r, t = pose.rotation, pose.translation
+    zero = jnp.zeros_like(r)
+    return jnp.concatenate(
+        [jnp.concatenate([r, so3.hat(t) @ r], axis=-1), jnp.concatenate([zero, r], axis=-1)],
+        axis=-2,
+    )
+
+
+def compose_covariance(
+    cov_a: Float[ArrayLike, "*b 6 6"],
+    rotation_a: Float[ArrayLike, "*b 3 3"],
+    motion_translation: Float[ArrayLike, "*b 3"],
+    motion_rotation: Float[ArrayLike, "*b 3 3"],
+    cov_motion: Float[ArrayLike, "*b 6 6"],
+) -> Float[Array, "*b 6 6"]:
+    """First-order covariance of `T_a · ΔT` from those of `T_a` and of `ΔT` (independent).
+
+    Errors are in the ESKF's convention (`msjax.filters.state`): a pose's error is
+    `[δp (world), δθ (right)]`, `p = p̂ + δp`, `R = R̂ Exp(δθ)`; the motion's is
+    `[δt (in frame a), δφ (right)]`. With `p_b = p_a + R_a t`, `R_b = R_a ΔR`, the Jacobians are
+    closed-form: `J_a = [[I, -R_a [t]×], [0, ΔRᵀ]]`, `J_Δ = [[R_a, 0], [0, I]]`, and the result
+    `J_a Σ_a J_aᵀ + J_Δ Σ_Δ J_Δᵀ` is symmetrised.
+    """
+    cov_a, r = as_float(cov_a), as_float(rotation_a)
+    t, dr, cov_m = as_float(motion_translation), as_float(motion_rotation), as_float(cov_motion)
+    check_last_dims("cov_a", cov_a, (6, 6))
+    check_last_dims("cov_motion", cov_m, (6, 6))
+    batch = jnp.broadcast_shapes(cov_a.shape[:-2], r.shape[:-2], t.shape[:-1], dr.shape[:-2],
+                                 cov_m.shape[:-2])  # fmt: skip
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=cov_a.dtype), (*batch, 3, 3))
+    zero = jnp.zeros_like(eye)
+    r, dr = jnp.broadcast_to(r, eye.shape), jnp.broadcast_to(dr, eye.shape)
+    ja = jnp.concatenate([jnp.concatenate([eye, -r @ so3.hat(t)], axis=-1),
+                          jnp.concatenate([zero, jnp.swapaxes(dr, -1, -2)], axis=-1)],
+                         axis=-2)  # fmt: skip
+    jm = jnp.concatenate([jnp.concatenate([r, zero], axis=-1),
+                          jnp.concatenate([zero, eye], axis=-1)], axis=-2)  # fmt: skip
+    out = ja @ cov_a @ jnp.swapaxes(ja, -1, -2) + jm @ cov_m @ jnp.swapaxes(jm, -1, -2)
+    return 0.5 * (out + jnp.swapaxes(out, -1, -2))
+
+
 def as_matrix(pose: Pose) -> Float[Array, "*b 4 4"]:
     """4x4 homogeneous matrix `[[R, t], [0, 1]]`."""
     pose = _checked(pose)

@@ -60,19 +60,6 @@ class MotionEstimate(NamedTuple):
     status: VOStatus
 
 
-def adjoint(pose: se3.Pose) -> Float[Array, "6 6"]:
-    """`Ad_T = [[R, [t]x R], [0, R]]` on `[rho, phi]`: `T Exp(ξ) T⁻¹ = Exp(Ad_T ξ)`."""
-    r, t = pose.rotation, pose.translation
-    zero = jnp.zeros_like(r)
-    return jnp.concatenate(
-        [
-            jnp.concatenate([r, so3.hat(t) @ r], axis=-1),
-            jnp.concatenate([zero, r], axis=-1),
-        ],
-        axis=-2,
-    )
-
-
 @functools.partial(jax.jit, static_argnames=("num_hypotheses", "robust"))
 def estimate_motion(
     key: PRNGKeyArray,
@@ -161,7 +148,7 @@ def estimate_motion(
                                depth_sigma=depth_sigma)  # fmt: skip
 
     motion = se3.inverse(ba.pose)
-    ad = adjoint(ba.pose)
+    ad = se3.adjoint(ba.pose)
     cov = ad @ ba.covariance @ ad.T
     cov = 0.5 * (cov + cov.T)
 

@@ -109,9 +109,8 @@ def body_measurement(
     cov = jnp.asarray(covariance)
     t_b = se3.compose(se3.compose(body_from_camera, motion), se3.inverse(body_from_camera))
     z0 = jnp.concatenate([t_b.translation, so3.log(t_b.rotation)])
-    r_bc = body_from_camera.rotation
-    top = t_b.rotation @ jnp.concatenate([r_bc, so3.hat(body_from_camera.translation) @ r_bc], 1)
-    jac = jnp.concatenate([top, jnp.concatenate([jnp.zeros_like(r_bc), r_bc], 1)], 0)
+    ad = se3.adjoint(body_from_camera)
+    jac = jnp.concatenate([t_b.rotation @ ad[:3], ad[3:]], 0)  # diag(R̂_b, I) Ad_{T_bc}
     r = jac @ cov @ jac.T
     return z0, 0.5 * (r + r.T)
 
@@ -178,28 +177,15 @@ def fill_constant_velocity(zs: np.ndarray, ok: np.ndarray) -> np.ndarray:
 
 @jax.jit
 def chain_with_covariance(start: se3.Pose, zs: Array, covs: Array):
-    """Chained absolute poses and their `[δp world, δθ right]` covariance (first order, exact J)."""
-    model = measurements.AbsolutePose()
-
-    def as_z(pose):
-        return jnp.concatenate([pose.translation, so3.log(pose.rotation)])
-
-    def perturbed(pose, d):
-        return se3.Pose(pose.rotation @ so3.exp(d[3:]), pose.translation + d[:3])
+    """Chained absolute poses `[p, Log R]` and their `[δp world, δθ right]` covariance (first
+    order, closed form: `se3.compose_covariance`), from the exact start (zero covariance)."""
 
     def step(carry, x):
         pose, cov = carry
         z, c = x
         new = _compose_z(pose, z)
-        z_new = as_z(new)
-        zero = jnp.zeros((6,), cov.dtype)
-        # Error of the previous pose (AbsolutePose convention) and of the motion (RelativePose).
-        a = jax.jacfwd(lambda d: model.residual(as_z(_compose_z(perturbed(pose, d), z)), z_new))
-        b = jax.jacfwd(lambda d: model.residual(as_z(_compose_z(pose, _boxplus_z(z, d))), z_new))
-        ja, jb = a(zero), b(zero)
-        cov = ja @ cov @ ja.T + jb @ c @ jb.T
-        cov = 0.5 * (cov + cov.T)
-        return (new, cov), (z_new, cov)
+        cov = se3.compose_covariance(cov, pose.rotation, z[:3], so3.exp(z[3:]), c)
+        return (new, cov), (jnp.concatenate([new.translation, so3.log(new.rotation)]), cov)
 
     cov0 = jnp.zeros((6, 6), zs.dtype)
     _, (z_abs, cov_abs) = jax.lax.scan(step, (start, cov0), (zs, covs))

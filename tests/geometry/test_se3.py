@@ -115,3 +115,51 @@ def test_bad_pose_shapes_raise_input_error():
 
     with pytest.raises(InputError, match="batch shape"):
         se3.compose(se3.Pose(jnp.zeros((2, 3, 3)), jnp.zeros((3, 3))), se3.identity())
+
+
+def _error(pose, ref):
+    # The ESKF's pose error: [p - p̂ (world), Log(R̂ᵀ R) (right)].
+    return jnp.concatenate([pose.translation - ref.translation,
+                            so3.log(ref.rotation.T @ pose.rotation)])  # fmt: skip
+
+
+def _random_cov(rng, scale):
+    a = rng.normal(size=(6, 6)) * scale
+    return a @ a.T + 1e-6 * np.eye(6)
+
+
+def _via_pose(d, r_a, p_a, t, dr):
+    ref = se3.Pose(r_a @ dr, p_a + r_a @ t)
+    r = r_a @ so3.exp(d[3:])
+    return _error(se3.Pose(r @ dr, p_a + d[:3] + r @ t), ref)
+
+
+def _via_motion(d, r_a, p_a, t, dr):
+    ref = se3.Pose(r_a @ dr, p_a + r_a @ t)
+    m = dr @ so3.exp(d[3:])
+    return _error(se3.Pose(r_a @ m, p_a + r_a @ (t + d[:3])), ref)
+
+
+@jax.jit
+def _jacobians(r_a, p_a, t, dr):
+    zero = jnp.zeros(6, p_a.dtype)
+    return (jax.jacfwd(_via_pose)(zero, r_a, p_a, t, dr),
+            jax.jacfwd(_via_motion)(zero, r_a, p_a, t, dr))  # fmt: skip
+
+
+def test_compose_covariance_matches_the_jacobians_by_jacfwd(rng):
+    # Closed form against automatic differentiation of the composition itself: the pose
+    # perturbed as (p + δp, R Exp(δθ)), the motion as (t + δt, ΔR Exp(δφ)). Batched over 4
+    # random cases, which also checks the batch axes.
+    n = 4
+    r_a = so3.exp(jnp.asarray(rng.normal(size=(n, 3))))
+    p_a, t = jnp.asarray(rng.normal(size=(n, 3))), jnp.asarray(rng.normal(size=(n, 3)))
+    dr = so3.exp(jnp.asarray(rng.normal(size=(n, 3))))
+    ca = jnp.asarray(np.stack([_random_cov(rng, 0.1) for _ in range(n)]))
+    cm = jnp.asarray(np.stack([_random_cov(rng, 0.05) for _ in range(n)]))
+    ja, jm = jax.vmap(_jacobians)(r_a, p_a, t, dr)
+    tr = lambda m: jnp.swapaxes(m, -1, -2)  # noqa: E731
+    want = ja @ ca @ tr(ja) + jm @ cm @ tr(jm)
+    got = se3.compose_covariance(ca, r_a, t, dr, cm)
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-13)
+    np.testing.assert_array_equal(got, tr(got))

@@ -125,7 +125,7 @@ def test_covariance_is_the_adjoint_transform_of_the_ba_covariance(batch):
         w = robust.huber(jnp.sum(e * e, axis=-1)).weight
         jac = jax.jacfwd(lambda eps: residuals(eps).reshape(-1))(zero)
         info = (jac * jnp.repeat(w, 3)[:, None]).T @ jac
-        return info, jax.jacfwd(inversion)(zero), vo.adjoint(pose_hat)
+        return info, jax.jacfwd(inversion)(zero), se3.adjoint(pose_hat)
 
     info, j, ad = (np.asarray(a) for a in reference(pose_hat, one.motion, points[0], obs))
     cov_ba = np.linalg.inv(info)

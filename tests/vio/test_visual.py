@@ -73,3 +73,38 @@ def test_compose_trajectory_matches_matrix_chain_and_fills_failures(rng):
     np.testing.assert_array_equal(filled[2], zs[1])
     np.testing.assert_array_equal(filled[3], zs[1])
     np.testing.assert_array_equal(filled[4], zs[4])
+
+
+def test_chained_covariance_is_the_first_order_covariance_of_the_whole_chain(rng):
+    # Independent of `se3.compose_covariance`: differentiate the final chained pose with
+    # respect to every motion's perturbation at once (jacfwd over the whole chain) and sum
+    # J_k C_k J_kᵀ; the chain's recursion must give the same covariance at every step.
+    m = 4
+    zs = jnp.asarray(np.concatenate([rng.normal(size=(m, 3)), 0.3 * rng.normal(size=(m, 3))], 1))
+    a = rng.normal(size=(m, 6, 6)) * 0.05
+    covs = jnp.asarray(a @ np.swapaxes(a, 1, 2) + 1e-6 * np.eye(6))
+    start = se3.exp(jnp.asarray(rng.normal(size=6)))
+    z_abs, cov_abs = visual.chain_with_covariance(start, zs, covs)
+
+    def chained(ds):
+        poses, pose = [], start
+        for i in range(m):
+            z = zs[i]
+            r = so3.exp(z[3:]) @ so3.exp(ds[i, 3:])
+            t = pose.translation + pose.rotation @ (z[:3] + ds[i, :3])
+            pose = se3.Pose(pose.rotation @ r, t)
+            poses.append(pose)
+        return poses
+
+    refs = chained(jnp.zeros((m, 6)))
+
+    def errors(ds):  # (m, 6): every step's pose error in the ESKF's convention
+        return jnp.stack([jnp.concatenate([p.translation - q.translation,
+                                           so3.log(q.rotation.T @ p.rotation)])
+                          for p, q in zip(chained(ds), refs, strict=True)])  # fmt: skip
+
+    j = jax.jit(jax.jacfwd(errors))(jnp.zeros((m, 6)))  # (m, 6, m, 6)
+    for k in range(m):
+        np.testing.assert_allclose(z_abs[k, :3], refs[k].translation, atol=1e-12)
+        want = sum(j[k, :, i] @ covs[i] @ j[k, :, i].T for i in range(k + 1))
+        np.testing.assert_allclose(cov_abs[k], want, rtol=1e-9, atol=1e-14)
