@@ -417,13 +417,8 @@ def clone(fs: FilterState) -> FilterState:
 
 
 def _propagate(x: NominalState, gyro: Array, accel: Array, dt: Array) -> NominalState:
-    """Euler nominal kinematics, the same expressions as `ins`'s `"euler"` step (DESIGN.md §4)."""
-    a_w = quaternion.rotate(x.quaternion, accel - x.accel_bias) + x.gravity
-    return x._replace(
-        position=x.position + x.velocity * dt + 0.5 * a_w * dt * dt,
-        velocity=x.velocity + a_w * dt,
-        quaternion=quaternion.integrate(x.quaternion, gyro - x.gyro_bias, dt),
-    )
+    """Euler nominal kinematics: `ins.step` (DESIGN.md §4), the INS's own step."""
+    return ins.step(x, jnp.concatenate([gyro, accel])[None], dt)
 
 
 def transition_jacobian(
@@ -534,8 +529,7 @@ def _predict(
         meas = jnp.concatenate(
             [jnp.concatenate([gyro, accel])[None], jnp.where(ok, later.astype(dtype), 0.0)]
         )
-        y = ins._rk4_step(ins._Kinematic(x.position, x.velocity, x.quaternion), dt, meas, x)
-        nominal = x._replace(position=y.p, velocity=y.v, quaternion=y.q)
+        nominal = ins.step(x, meas, dt, method="rk4")
     fx = jnp.eye(DIM, dtype=dtype).at[:ERROR_DIM, :ERROR_DIM].set(
         transition_jacobian(fs.nominal, gyro, accel, dt)
     )
@@ -709,7 +703,7 @@ def run(
         samples = jnp.concatenate([inputs.gyro, inputs.accel], axis=-1).astype(dtype)
         dt_in = jnp.asarray(inputs.dt, dtype)
         safe_dt = jnp.where(jnp.isfinite(dt_in) & (dt_in > 0), dt_in, 0.0)
-        later, well_posed = ins._interpolate(samples, safe_dt, (0.5, 1.0))
+        later, well_posed = ins.interpolate(samples, safe_dt, (0.5, 1.0))
         later = jnp.where(well_posed[None, :, None], later, samples[None])
         later = jnp.swapaxes(later, 0, 1)  # (n, 2, 6)
     else:

@@ -116,7 +116,7 @@ def _offset_table(dt: Array) -> Array:
     return jnp.stack([b3, b2, b1, jnp.zeros_like(f1), f1, f2, f3], axis=-1)
 
 
-def _interpolate(samples: Array, dt: Array, fractions: tuple[float, ...]) -> tuple[Array, Array]:
+def interpolate(samples: Array, dt: Array, fractions: tuple[float, ...]) -> tuple[Array, Array]:
     """Samples interpolated at `t_k + f dt_k` for each f, by Lagrange on the stencil k-1..k+2.
 
     Args:
@@ -207,7 +207,36 @@ def _rk4_step(y, dt, meas, state0):
 
 
 _STEPS = {"euler": _euler_step, "midpoint": _midpoint_step, "rk4": _rk4_step}
-_FRACTIONS = {"euler": (0.0,), "midpoint": (0.0, 0.5), "rk4": (0.0, 0.5, 1.0)}
+FRACTIONS = {"euler": (0.0,), "midpoint": (0.0, 0.5), "rk4": (0.0, 0.5, 1.0)}
+"""Where in a step each method evaluates the measurements (fractions of `dt`)."""
+
+
+def step(
+    state0: NominalState, samples: Float[ArrayLike, "m 6"], dt: Float[ArrayLike, ""], *,
+    method: str = "euler",
+) -> NominalState:
+    """One step of the nominal kinematics (module note), the step `integrate` takes.
+
+    Args:
+        state0: unbatched nominal state at the step's start (its biases and gravity are held).
+        samples: (m, 6) `[w_m, a_m]` at the step's fractions `FRACTIONS[method]` (m = 1
+            for "euler", 2 for "midpoint", 3 for "rk4").
+        dt: step length (s).
+        method: "euler", "midpoint" or "rk4".
+
+    Returns:
+        The state after `dt` (position, velocity, quaternion moved; the rest unchanged). No
+        checks of `dt` or finiteness: `integrate` and the ESKF's predict do those.
+    """
+    if method not in _STEPS:
+        raise ValueError(f"method must be one of {tuple(_STEPS)}, got {method!r}")
+    meas = jnp.asarray(samples)
+    if meas.shape != (len(FRACTIONS[method]), 6):
+        raise ValueError(f"samples must have shape {(len(FRACTIONS[method]), 6)} for "
+                         f"{method!r}, got {meas.shape}")  # fmt: skip
+    x = state0
+    y = _STEPS[method](_Kinematic(x.position, x.velocity, x.quaternion), dt, meas, x)
+    return x._replace(position=y.p, velocity=y.v, quaternion=y.q)
 
 
 def _checked_inputs(
@@ -268,17 +297,17 @@ def integrate_with_info(
     dt_ok = jnp.isfinite(dt) & (dt > 0) & any_valid
     safe_dt = jnp.where(dt_ok, dt, 0.0)
     if n == 0:
-        meas = jnp.zeros((len(_FRACTIONS[method]), 0, 6), samples.dtype)
+        meas = jnp.zeros((len(FRACTIONS[method]), 0, 6), samples.dtype)
     elif method == "euler":
         meas = samples[None]
     else:
-        meas, well_posed = _interpolate(samples, safe_dt, _FRACTIONS[method])
+        meas, well_posed = interpolate(samples, safe_dt, FRACTIONS[method])
         meas = jnp.where(well_posed[None, :, None], meas, samples[None])
-    step = functools.partial(_STEPS[method], state0=x0)
+    advance = functools.partial(_STEPS[method], state0=x0)
 
     def body(y: _Kinematic, inputs):
         h, ok, m = inputs
-        new = step(y, h, m)
+        new = advance(y, h, m)
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(f)) for f in new]))
         use = ok & finite
         kept = _Kinematic(*(jnp.where(use, a, b) for a, b in zip(new, y, strict=True)))

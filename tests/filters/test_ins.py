@@ -169,6 +169,24 @@ def test_euler_matches_design_equations(rng):
     np.testing.assert_allclose(quaternion.to_matrix(xs.quaternion[-1]), r.as_matrix(), atol=1e-10)
 
 
+@pytest.mark.parametrize("method", ["euler", "rk4"])  # the ESKF's two propagations
+def test_public_step_is_the_step_integrate_takes(rng, method):
+    # `ins.step` (the ESKF's propagation) on constant measurements equals one step of
+    # `integrate`, whose interpolant of one sample is that sample at every stage.
+    x0 = state.make_state(rng.normal(size=3), quaternion.normalize(jnp.asarray(rng.normal(size=4))),
+                          velocity=rng.normal(size=3), accel_bias=0.1 * rng.normal(size=3),
+                          gyro_bias=0.1 * rng.normal(size=3))  # fmt: skip
+    sample = np.concatenate([rng.normal(size=3), rng.normal(size=3) + [0, 0, 9.81]])
+    m = len(ins.FRACTIONS[method])
+    one = jax.jit(ins.step, static_argnames="method")(x0, np.tile(sample, (m, 1)), 0.01,
+                                                      method=method)  # fmt: skip
+    xs, _ = INTEGRATE[method](x0, sample[None, :3], sample[None, 3:], np.array([0.01]))
+    for a, b in zip(one, jax.tree.map(lambda x: x[-1], xs), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
+    with pytest.raises(ValueError, match="samples must have shape"):
+        ins.step(x0, np.zeros((m + 1, 6)), 0.01, method=method)
+
+
 def test_smooth_is_three_sample_moving_average(rng):
     n = 100
     meas = rng.normal(size=(n, 6))
