@@ -1,10 +1,13 @@
-"""Tests of msjax.vio.visual: body-frame measurement conversion, trajectory composition."""
+"""Tests of msjax.vio.visual: body-frame measurement conversion, trajectory composition, the
+chained covariance and the two-slot VO fusion."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from msjax.data import synthetic
+from msjax.eval import metrics
 from msjax.filters import measurements
 from msjax.geometry import se3, so3
 from msjax.vio import visual
@@ -108,3 +111,34 @@ def test_chained_covariance_is_the_first_order_covariance_of_the_whole_chain(rng
         np.testing.assert_allclose(z_abs[k, :3], refs[k].translation, atol=1e-12)
         want = sum(j[k, :, i] @ covs[i] @ j[k, :, i].T for i in range(k + 1))
         np.testing.assert_allclose(cov_abs[k], want, rtol=1e-9, atol=1e-14)
+
+
+def test_fuse_vo_weights_by_information_gates_disagreement_and_keeps_the_single_ones(rng):
+    # Four pairs: both measured and agreeing (translation-only difference, so the fused motion
+    # is the exact Gaussian product), both measured and 100 sigma apart (the smaller
+    # covariance wins), one measured in each slot, neither.
+    za = np.tile([0.1, 0.0, 0.0, 0.0, 0.02, 0.0], (5, 1))
+    zb = za.copy()
+    zb[0, :3] += [0.003, -0.002, 0.001]
+    zb[1, :3] += 1.0
+    ca = np.broadcast_to(np.diag([1e-4, 4e-4, 1e-4, 1e-6, 1e-6, 1e-6]), (5, 6, 6)).copy()
+    cb = np.broadcast_to(np.diag([3e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6]), (5, 6, 6)).copy()
+    cb[1] *= 4.0  # b is the less certain one where they disagree
+    a = visual.from_body_motions(za, ca, np.array([True, True, True, False, False]))
+    b = visual.from_body_motions(zb, cb, np.array([True, True, False, True, False]))
+    gate = float(metrics.chi2_ppf(0.999, 6.0))
+    z, ok = visual.fuse_vo([a, b], gate)
+    np.testing.assert_array_equal(ok, [True, True, True, True, False])
+    va, vb = np.diagonal(ca[0])[:3], np.diagonal(cb[0])[:3]
+    product = (vb * za[0, :3] + va * zb[0, :3]) / (va + vb)
+    np.testing.assert_allclose(z[0, :3], product, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(z[0, 3:], za[0, 3:], atol=1e-12)  # equal rotations stay
+    np.testing.assert_array_equal(z[1], za[1])  # gated: the smaller covariance trace
+    np.testing.assert_array_equal(z[2], za[2])
+    np.testing.assert_array_equal(z[3], zb[3])
+    # One slot passes through; three are refused.
+    z1, ok1 = visual.fuse_vo([a], gate)
+    np.testing.assert_array_equal(z1, za)
+    np.testing.assert_array_equal(ok1, a.ok)
+    with pytest.raises(ValueError, match="one or two slots"):
+        visual.fuse_vo([a, a, b], gate)
