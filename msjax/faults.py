@@ -45,7 +45,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 
 from msjax.errors import InputError
 from msjax.eval import metrics
-from msjax.filters import eskf, imu, state
+from msjax.filters import eskf, gate, imu, state
 from msjax.geometry import quaternion, so3
 
 CLASSES = (
@@ -167,7 +167,7 @@ class FaultOptions:
 
     def gate(self) -> float:
         """The chi-square NIS gate of a 6-dof VO measurement, `chi2_ppf(gate_probability, 6)`."""
-        return float(metrics.chi2_ppf(self.gate_probability, float(POSE_DOF)))
+        return float(gate.chi2_ppf(self.gate_probability, float(POSE_DOF)))
 
 
 class FaultDraw(NamedTuple):

@@ -25,6 +25,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from msjax.data.sequence import Trajectory
 from msjax.eval import association
+from msjax.filters.gate import chi2_ppf
 from msjax.geometry import quaternion
 from msjax.geometry.alignment import Similarity, umeyama
 
@@ -520,38 +521,6 @@ def anees(
     m = jnp.ones(v.shape, bool) if mask is None else jnp.asarray(mask, bool).reshape(v.shape)
     count = jnp.sum(m, axis=0)
     return jnp.sum(jnp.where(m, v, 0.0), axis=0) / jnp.maximum(count, 1).astype(v.dtype)
-
-
-@jax.jit
-def chi2_ppf(p: Float[ArrayLike, "*b"], dof: Float[ArrayLike, "*b"]) -> Float[Array, "*b"]:
-    """Chi-square quantile `F⁻¹(p; dof)` by bisection on `F(x) = P(dof/2, x/2)` (`gammainc`).
-
-    Bisection on `[0, dof + 40 sqrt(2 dof) + 100]` (beyond any quantile with `p <= 1 - 1e-16`)
-    for a fixed 160 halvings, i.e. to the last bit in float64 and float32; jit- and vmap-able.
-
-    Args:
-        p: probabilities in (0, 1); 0 maps to 0, 1 to the bracket's upper end.
-        dof: degrees of freedom, > 0.
-
-    Returns:
-        The quantiles x with `F(x) = p`.
-    """
-    p = jnp.asarray(p)
-    p = p if jnp.issubdtype(p.dtype, jnp.floating) else p.astype(jnp.result_type(float))
-    k = jnp.asarray(dof, p.dtype)
-    p, k = jnp.broadcast_arrays(p, k)
-    k = jnp.maximum(k, jnp.finfo(p.dtype).tiny)
-    lo = jnp.zeros_like(p)
-    hi = k + 40.0 * jnp.sqrt(2.0 * k) + 100.0
-
-    def body(_, bracket):
-        lo, hi = bracket
-        mid = 0.5 * (lo + hi)
-        below = jax.scipy.special.gammainc(0.5 * k, 0.5 * mid) < p
-        return jnp.where(below, mid, lo), jnp.where(below, hi, mid)
-
-    lo, hi = jax.lax.fori_loop(0, 160, body, (lo, hi))
-    return 0.5 * (lo + hi)
 
 
 def chi2_band(

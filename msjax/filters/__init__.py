@@ -3,7 +3,7 @@
 Imports only `msjax.geometry` (STYLE.md "Layout").
 """
 
-from msjax.filters import eskf, imu, ins, measurements, preintegration, state
+from msjax.filters import eskf, gate, imu, ins, measurements, preintegration, state
 from msjax.filters.eskf import (
     FilterState,
     NoiseParams,
@@ -77,6 +77,7 @@ __all__ = [
     "boxminus",
     "boxplus",
     "eskf",
+    "gate",
     "from_datasheet",
     "from_pose",
     "from_vector",

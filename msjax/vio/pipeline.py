@@ -68,6 +68,7 @@ from msjax.data.sequence import Sequence, Trajectory
 from msjax.errors import InputError
 from msjax.eval import metrics
 from msjax.filters import eskf, ins, measurements, state
+from msjax.filters.gate import chi2_ppf
 from msjax.geometry import quaternion, se3
 from msjax.vio import params as vio_params
 from msjax.vio.params import VioParams
@@ -399,7 +400,7 @@ def run_filter(
         clone_after=clone, slots=s,
     )  # fmt: skip
     initial = _INITIAL_STATE(_initial_nominal(fr), np.repeat(sig, 3))
-    gate = np.asarray(metrics.chi2_ppf(params.gate_probability, 6.0))
+    gate = np.asarray(chi2_ppf(params.gate_probability, 6.0))
     out = _ekf(model)(params.imu_noise, _pad_inputs(inputs), initial, gate)
     pos = np.concatenate([np.asarray(initial.nominal.position)[None],
                           np.asarray(out.states.position)[steps]])  # fmt: skip
@@ -620,7 +621,7 @@ def run_sequence(
         # here with what to pass, before any work (not per configuration, deep inside).
         params = vio_params.for_sequence(seq)
     gate_p = vio_params.GATE_PROBABILITY if params is None else params.gate_probability
-    gate = float(metrics.chi2_ppf(gate_p, 6.0))
+    gate = float(chi2_ppf(gate_p, 6.0))
     cache: dict[str, VisualMeasurements] = {}
 
     def base(name: str) -> VisualMeasurements:
