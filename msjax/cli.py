@@ -326,15 +326,11 @@ def _run(args: argparse.Namespace) -> int:
         raise InputError(f"--params {args.params}: sequence {seq.name!r} has no IMU, so no "
                          "filter runs (VO only); leave --params out")  # fmt: skip
     _persistent_compilation_cache()
-    try:
-        result = pipeline.run_sequence(
-            seq, configs, frames=args.frames, seed=args.seed, progress=not args.quiet,
-            model=args.model, workers=args.workers, params=params,
-        )  # fmt: skip
-    except ValueError as e:
-        if "has no IMU noise preset" not in str(e):
-            raise
-        raise InputError(_one_line(e)) from None
+    # Every source `msjax run` reads has an IMU preset or no IMU (`params.PRESETS`).
+    result = pipeline.run_sequence(
+        seq, configs, frames=args.frames, seed=args.seed, progress=not args.quiet,
+        model=args.model, workers=args.workers, params=params,
+    )  # fmt: skip
     print(report.format_table(result))
     with files.atomic_dir(args.out, command="run", overwrite=args.overwrite,
                           inputs=inputs) as tmp:  # fmt: skip
