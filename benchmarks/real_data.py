@@ -27,7 +27,6 @@ functions below (`euroc_*`, `kitti_*`), so the test and this script measure the 
 """
 
 import argparse
-import functools
 import math
 import os
 import pathlib
@@ -48,6 +47,7 @@ from msjax.eval.association import associate  # noqa: E402
 from msjax.eval.metrics import ate, chi2_ppf  # noqa: E402
 from msjax.filters import eskf, measurements  # noqa: E402
 from msjax.filters.imu import ADIS16448, ImuNoise  # noqa: E402
+from msjax.filters.inputs import scatter  # noqa: E402
 from msjax.filters.ins import integrate  # noqa: E402
 from msjax.filters.state import NominalState, make_state  # noqa: E402
 from msjax.geometry import quaternion  # noqa: E402
@@ -191,37 +191,13 @@ def make_inputs(
     The last sample has `dt = 0` (a no-op step), so `states[k]` lies at `t[k + 1]` for
     `k < N - 1`. `z` (M, m) and `z_cov` (M, m, m) go to the steps `meas_step` (M,).
     """
-    n, dim = len(t), z.shape[1]
     dt = np.append(np.diff(t), 0.0)
-    zz = np.zeros((n, dim))
-    cc = np.tile(np.eye(dim), (n, 1, 1))
-    has = np.zeros(n, bool)
-    zz[meas_step], cc[meas_step], has[meas_step] = z, z_cov, True
-    return eskf.RunInputs(
-        dt=jnp.asarray(dt),
-        gyro=jnp.asarray(gyro),
-        accel=jnp.asarray(accel),
-        z=jnp.asarray(zz),
-        z_cov=jnp.asarray(cc),
-        has_measurement=jnp.asarray(has),
-        clone_after=jnp.zeros(n, bool),
-    )
-
-
-@functools.cache
-def _jitted_run(gate: float | None):
-    """`eskf.run` jitted with the model as a traced pytree argument (one compile per model
-    type, gate and input length)."""
-
-    def run(params, inputs, initial, model):
-        return eskf.run(params, inputs, initial, model=model, gate=gate)
-
-    return jax.jit(run)
+    return scatter(dt, gyro, accel, meas_step, z, z_cov, clone=False)
 
 
 def run_filter(params, inputs, initial, model, *, gate: float | None = None) -> "eskf.RunOutputs":
-    """`eskf.run` through the shared jitted function (see `_jitted_run`)."""
-    return _jitted_run(gate)(params, inputs, initial, model)
+    """`eskf.run` through its shared jitted entry point, `eskf.run_jit`."""
+    return eskf.run_jit(params, inputs, initial, model=model, gate=gate)
 
 
 _ins = jax.jit(integrate)

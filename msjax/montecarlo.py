@@ -55,6 +55,7 @@ from msjax.data import synthetic, trajectories
 from msjax.errors import InputError
 from msjax.eval import metrics
 from msjax.filters import eskf, imu, measurements, state
+from msjax.filters.inputs import scatter
 from msjax.geometry import quaternion, se3, so3
 
 MODES = ("relative", "absolute")
@@ -170,7 +171,7 @@ def _scenario(
     return scen, jnp.asarray(t, dtype)
 
 
-def _simulate_one(key: Array, scen: _Scenario, mode: str, model_dim: int):
+def _simulate_one(key: Array, scen: _Scenario, mode: str):
     """Inputs, initial filter state and true biases of one run (pure, vmapped by the callers)."""
     k_imu, k_init, k_vo = jax.random.split(key, 3)
     kin = scen.kinematics
@@ -217,19 +218,9 @@ def _simulate_one(key: Array, scen: _Scenario, mode: str, model_dim: int):
         z = jnp.concatenate([p_abs, rv_abs], axis=-1)
         z_cov = covs
     step = scen.vo_index - 1  # filter step k ends at state index k + 1
-    has = jnp.zeros((n,), bool).at[step].set(True)
-    z_full = jnp.zeros((n, model_dim), dtype).at[step].set(z)
-    cov_full = jnp.broadcast_to(jnp.eye(model_dim, dtype=dtype), (n, model_dim, model_dim))
-    cov_full = cov_full.at[step].set(z_cov)
     dt = jnp.diff(kin.timestamps)
-    inputs = eskf.RunInputs(
-        dt=dt,
-        gyro=meas.gyro[:n],
-        accel=meas.accel[:n],
-        z=z_full,
-        z_cov=cov_full,
-        has_measurement=has,
-        clone_after=has if mode == "relative" else jnp.zeros((n,), bool),
+    inputs = scatter(
+        dt, meas.gyro[:n], meas.accel[:n], step, z, z_cov, clone=mode == "relative"
     )
     return inputs, initial, meas.accel_bias[1:], meas.gyro_bias[1:]
 
@@ -289,9 +280,8 @@ def simulate_runs(
     )
     scen, _ = _scenario(config, noise, vo_sigma, initial_sigma)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(num_runs))
-    dim = model_of(mode).dim
-    sim = jax.jit(jax.vmap(_simulate_one, in_axes=(0, None, None, None)), static_argnums=(2, 3))
-    inputs, initial, ab, wb = sim(keys, scen, mode, dim)
+    sim = jax.jit(jax.vmap(_simulate_one, in_axes=(0, None, None)), static_argnums=(2,))
+    inputs, initial, ab, wb = sim(keys, scen, mode)
     t, p, q, v, dist = _truth_arrays(scen.kinematics)
     return inputs, initial, Truth(t, p, q, v, dist, ab, wb)
 
@@ -309,11 +299,11 @@ def pose_errors(states: state.NominalState, positions: Array, quaternions: Array
     return e, heading
 
 
-def _chunk_fn(mode: str, model, dim: int):
+def _chunk_fn(mode: str, model):
     """(key, run indices, scenario, params) -> per-run, per-step errors and NEES."""
 
     def one(key, index, scen, params):
-        inputs, initial, _, _ = _simulate_one(jax.random.fold_in(key, index), scen, mode, dim)
+        inputs, initial, _, _ = _simulate_one(jax.random.fold_in(key, index), scen, mode)
         out = eskf.run(params, inputs, initial, model=model)
         kin = scen.kinematics
         e, heading = pose_errors(out.states, kin.positions[1:], kin.quaternions[1:])
@@ -455,7 +445,7 @@ def study(
     if faults is not None:
         return _fault_study(key, config, scen, params, faults, num_runs=num_runs,
                             chunk_size=chunk_size, progress=progress, devs=devs)  # fmt: skip
-    fn = _chunk_fn(mode, model, model.dim)
+    fn = _chunk_fn(mode, model)
     index_example = jnp.arange(chunk, dtype=jnp.int32)
     jitted, place = _sharded(fn, devs, 2)
     start = time.perf_counter()

@@ -107,31 +107,13 @@ def as_batch(data: Any) -> Batch:
 
 def _run_nll(params: eskf.NoiseParams, inputs: eskf.RunInputs, initial: eskf.FilterState,
              model) -> tuple[Array, Array]:  # fmt: skip
-    """(sum of 0.5 (νᵀS⁻¹ν + log det S) over accepted updates, number of them) for one run."""
+    """(sum of 0.5 (νᵀS⁻¹ν + log det S) over accepted updates, number of them) for one run.
 
-    def body(carry, step):
-        fs, total, count = carry
-        dt, gyro, accel, z, z_cov, has, do_clone = step
-        fs = eskf.predict(fs, gyro, accel, dt, params)
-        y, h = eskf.measurement_jacobian(model, fs, z)
-        s = h @ fs.covariance @ h.T + z_cov
-        s = 0.5 * (s + s.T)
-        chol = jnp.linalg.cholesky(s)
-        ok = jnp.all(jnp.isfinite(chol)) & jnp.all(jnp.isfinite(y))
-        chol = jnp.where(ok, chol, jnp.eye(model.dim, dtype=s.dtype))
-        white = jax.scipy.linalg.solve_triangular(chol, jnp.where(ok, y, 0.0), lower=True)
-        term = 0.5 * jnp.sum(white * white) + jnp.sum(jnp.log(jnp.diagonal(chol)))
-        new, info = eskf.update(fs, model, z, z_cov)
-        use = jnp.asarray(has, bool) & info.accepted & ok
-        fs = jax.tree.map(lambda a, b: jnp.where(use, a, b), new, fs)
-        cloned = eskf.clone(fs)
-        fs = jax.tree.map(lambda a, b: jnp.where(jnp.asarray(do_clone, bool), a, b), cloned, fs)
-        total = total + jnp.where(use, term, 0.0)
-        return (fs, total, count + use.astype(total.dtype)), None
-
-    zero = jnp.zeros((), initial.covariance.dtype)
-    (_, total, count), _ = lax.scan(body, (initial, zero, zero), tuple(inputs))
-    return total, count
+    The filter is `eskf.run` itself (no gate: a gated update would drop its likelihood term).
+    """
+    out = eskf.run(params, inputs, initial, model=model)
+    term = 0.5 * (out.nis + out.log_det)
+    return jnp.sum(jnp.where(out.accepted, term, 0.0)), jnp.sum(out.accepted.astype(term.dtype))
 
 
 def nll_loss(params: eskf.NoiseParams, batch: Batch, *, model=None) -> Float[Array, ""]:

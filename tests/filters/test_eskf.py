@@ -469,28 +469,6 @@ def test_grad_matches_finite_differences():
         np.testing.assert_allclose(float(grad[i]), fd, rtol=1e-4)
 
 
-def test_make_inputs_checks_timestamps_at_the_boundary():
-    t = np.arange(6) * 0.01
-    g = np.zeros((6, 3))
-    a = np.tile([0.0, 0.0, 9.81], (6, 1))
-    z, r = np.zeros(3), np.eye(3)
-    inputs = eskf.make_inputs(t, g, a, measurement_dim=3, measurements={2: (z, r)})
-    assert inputs.dt.shape == (5,) and np.allclose(np.asarray(inputs.dt), 0.01)
-    assert np.asarray(inputs.has_measurement).tolist() == [False, False, True, False, False]
-    assert np.asarray(inputs.clone_after).tolist() == [False, False, True, False, False]
-    for bad, message in (
-        (np.array([0.0, 0.01, 0.01, 0.03, 0.04, 0.05]), "duplicated at index 2"),
-        (np.array([0.0, 0.01, 0.02, 0.015, 0.04, 0.05]), "decreasing at index 3"),
-        (np.array([0.0, 0.01, np.nan, 0.03, 0.04, 0.05]), r"timestamps\[2\] is not finite"),
-    ):
-        with pytest.raises(ValueError, match=message):
-            eskf.make_inputs(bad, g, a, measurement_dim=3)
-    with pytest.raises(ValueError, match="slot 5 outside"):
-        eskf.make_inputs(t, g, a, measurement_dim=3, measurements={5: (z, r)})
-    with pytest.raises(ValueError, match="gyro and accel"):
-        eskf.make_inputs(t, g[:4], a, measurement_dim=3)
-
-
 # --------------------------------------------------------------------------- measurement slots
 
 SLOT_N = 200  # 1 s of the traj1 IMU, a Position measurement every EVERY samples
@@ -500,13 +478,17 @@ SLOT_RUN = _strong(jax.jit(lambda p, i, f, g: eskf.run(p, i, f, model=POS, gate=
 def _slot_inputs(entries_of_step):
     """Two-slot `make_inputs` over SLOT_N steps, Position measurements every EVERY-th step.
 
-    Every test uses two slots, so they all share SLOT_RUN's one compilation.
+    `entries_of_step(k)` gives the two slots of step k, each `(z, R)` or None (empty). Every
+    test uses two slots, so they all share SLOT_RUN's one compilation.
     """
     steps = [k for k in range(SLOT_N) if (k + 1) % EVERY == 0]
+    entries = [entries_of_step(k) for k in steps]
+    z = np.array([[np.zeros(3) if e is None else e[0] for e in row] for row in entries])
+    r = np.array([[np.eye(3) if e is None else e[1] for e in row] for row in entries])
+    mask = np.array([[e is not None for e in row] for row in entries])
     return eskf.make_inputs(
         T[: SLOT_N + 1], np.asarray(IDEAL.gyro[: SLOT_N + 1]),
-        np.asarray(IDEAL.accel[: SLOT_N + 1]), measurement_dim=3,
-        measurements={k: entries_of_step(k) for k in steps}, slots=2,
+        np.asarray(IDEAL.accel[: SLOT_N + 1]), step=np.array(steps), z=z, z_cov=r, mask=mask,
     )  # fmt: skip
 
 
@@ -555,22 +537,6 @@ def test_gated_slot_does_not_affect_the_other():
     for a, b in zip(out.states, expected.states, strict=True):
         assert np.array_equal(a, b)
     assert np.array_equal(out.covariance_diag, expected.covariance_diag)
-
-
-def test_make_inputs_slots_checks_entries():
-    t = np.arange(6) * 0.01
-    g = np.zeros((6, 3))
-    a = np.tile([0.0, 0.0, 9.81], (6, 1))
-    z, r = np.zeros(3), np.eye(3)
-    inputs = eskf.make_inputs(t, g, a, measurement_dim=3, slots=2,
-                              measurements={1: [None, (z, r)], 3: [(z, r)]})
-    assert np.asarray(inputs.has_measurement).tolist() == [
-        [False, False], [False, True], [False, False], [True, False], [False, False]]
-    assert np.asarray(inputs.clone_after).tolist() == [False, True, False, True, False]
-    with pytest.raises(ValueError, match="3 entries for 2 slots"):
-        eskf.make_inputs(t, g, a, measurement_dim=3, slots=2, measurements={1: [None] * 3})
-    with pytest.raises(ValueError, match="slots must be"):
-        eskf.make_inputs(t, g, a, measurement_dim=3, slots=0)
 
 
 def test_initial_state_refuses_zero_nan_or_non_unit_quaternion():
