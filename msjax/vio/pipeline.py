@@ -58,24 +58,45 @@ the results); a configuration that raises anyway (e.g. missing cameras) is recor
 
 import time
 from collections.abc import Callable, Iterable, Mapping
-from typing import Any, NamedTuple
+from typing import Any
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from msjax.data.sequence import Sequence, Trajectory
 from msjax.errors import InputError
-from msjax.eval import metrics
-from msjax.filters import eskf, ins, measurements, state
 from msjax.filters.gate import chi2_ppf
 from msjax.geometry import quaternion, se3
 from msjax.vio import params as vio_params
+from msjax.vio.frames import (
+    TIME_TOLERANCE,
+    Frames,
+    frame_times,
+    interpolate_groundtruth,
+    prepare,
+    start_pose,
+)
+from msjax.vio.fusion import (
+    IMU_BUCKET,
+    MODELS,
+    SLOTS,
+    FilterResult,
+    integrate_ins,
+    run_filter,
+    scale_measurements,
+)
 from msjax.vio.params import VioParams
+from msjax.vio.scoring import (
+    ABSENT_NO_IMU,
+    ABSENT_NO_START,
+    UNSCORED,
+    _absent,
+    _failed,
+    _score,
+    evaluate,
+)
 from msjax.vio.visual import (
     MIN_INLIERS,
     VisualMeasurements,
-    chain_with_covariance,
     compose_trajectory,
     fill_constant_velocity,
     fuse_vo,
@@ -83,13 +104,19 @@ from msjax.vio.visual import (
     visual_measurements,
 )
 
+# The frames, the INS/EKF and the scoring live in `frames`, `fusion` and `scoring`; their public
+# names are part of this module's API.
+__all__ = [
+    "ABSENT_NO_IMU", "ABSENT_NO_START", "CONFIGS", "FRONTEND_OPTIONS", "IMU_BUCKET", "METHODS",
+    "MODELS", "SLOTS", "TIME_TOLERANCE", "UNSCORED", "VO_OPTIONS", "FilterResult", "Frames",
+    "available_configs", "evaluate", "frame_times", "integrate_ins", "prepare", "run_filter",
+    "run_sequence", "scale_measurements",
+]  # fmt: skip
+
 CONFIGS = ("visible", "thermal", "multispectral", "fourway", "union")
 """Camera configurations (DESIGN.md §7); "union" fuses the visible and thermal VO in the EKF."""
 METHODS = ("ins", "vo", "ekf")
-MODELS = ("relative", "absolute")
 
-TIME_TOLERANCE = 1e-6
-"""Seconds: a frame timestamp must equal an IMU timestamp to within this."""
 
 FRONTEND_OPTIONS: dict[str, dict[str, Any]] = {
     # Real driving at 1226x370 (README, "Real images"): five times the corners of a 640x480
@@ -110,199 +137,8 @@ VO_OPTIONS: dict[str, dict[str, Any]] = {
 }
 """`stereo_vo.estimate_motion` options by data source when `run_sequence` gets none."""
 
-SLOTS = 2
-"""Measurement slots of the EKF per frame step (two: "union" = visible + thermal)."""
-
-ABSENT_NO_IMU = "absent: no IMU"
-"""Status of the INS and EKF entries of a sequence without IMU (a VO-only run)."""
-ABSENT_NO_START = "absent: no ground truth to start the INS from"
-"""Status of the INS and EKF entries of a sequence with IMU but no ground truth: their start
-state (velocity, attitude to gravity) would come from it; msjax has no initialiser yet."""
-UNSCORED = "unscored: no ground truth"
-"""Status of an estimate (VO) of a sequence without ground truth: computed, metrics None."""
-
 
 # --------------------------------------------------------------------------- frames, IMU, GT
-
-
-class Frames(NamedTuple):
-    """The frames of a run and the IMU samples between the first and the last.
-
-    Attributes:
-        times: (N,) frame timestamps (s).
-        imu_index: (N,) index of each frame's IMU sample in `sequence.imu`.
-        groundtruth: body ground truth at the frame times (N poses).
-        velocity0: (3,) ground-truth world velocity at frame 0 (m/s; zeros if unknown).
-        imu_times: (n + 1,) IMU timestamps from frame 0 to the last frame.
-        gyro: (n + 1, 3) rad/s; accel: (n + 1, 3) m/s² (the last sample is not integrated).
-        source: `sequence.metadata["source"]`.
-    """
-
-    times: np.ndarray
-    imu_index: np.ndarray
-    groundtruth: Trajectory
-    velocity0: np.ndarray
-    imu_times: np.ndarray
-    gyro: np.ndarray
-    accel: np.ndarray
-    source: str
-
-
-def _interpolate_groundtruth(seq: Sequence, times: np.ndarray):
-    """Ground-truth poses (and velocity at times[0]) at `times`, slerp / linear in between."""
-    if seq.groundtruth is None:
-        raise ValueError(f"sequence {seq.name!r} has no ground truth")
-    gt = seq.groundtruth.trajectory
-    t = np.asarray(gt.timestamps, np.float64)
-    gt_p = np.asarray(gt.positions, np.float64)
-    gt_q = np.asarray(gt.quaternions, np.float64)
-    if times[0] < t[0] - TIME_TOLERANCE or times[-1] > t[-1] + TIME_TOLERANCE:
-        raise ValueError(
-            f"sequence {seq.name!r}: ground truth covers {t[0]:.6f}..{t[-1]:.6f} s, frames "
-            f"{times[0]:.6f}..{times[-1]:.6f} s"
-        )
-    hi = np.clip(np.searchsorted(t, times), 1, len(t) - 1)
-    lo = hi - 1
-    frac = np.clip((times - t[lo]) / np.maximum(t[hi] - t[lo], 1e-12), 0.0, 1.0)
-    # Frames on ground-truth samples (synthetic: the IMU grid) take them exactly.
-    frac = np.where(np.abs(times - t[lo]) <= TIME_TOLERANCE, 0.0, frac)
-    frac = np.where(np.abs(times - t[hi]) <= TIME_TOLERANCE, 1.0, frac)
-    pos = gt_p[lo] + frac[:, None] * (gt_p[hi] - gt_p[lo])
-    if np.all((frac == 0.0) | (frac == 1.0)):
-        quat = np.where((frac == 0.0)[:, None], gt_q[lo], gt_q[hi])
-    else:
-        quat = np.asarray(quaternion.slerp(gt_q[lo], gt_q[hi], frac))
-    vel = seq.groundtruth.velocities
-    if vel is None:
-        v0 = np.zeros(3)
-    else:
-        v = np.asarray(vel, np.float64)
-        v0 = v[lo[0]] + frac[0] * (v[hi[0]] - v[lo[0]])
-    return Trajectory(np.asarray(times, np.float64), pos, quat), v0
-
-
-def prepare(seq: Sequence, config_camera: str, frames: int | None = None) -> Frames:
-    """The frame times of camera `config_camera`, their IMU indices, the IMU slice and the GT.
-
-    Args:
-        seq: a sequence with IMU and ground truth (`run_sequence` runs without them through
-            `frame_times`).
-        config_camera: the camera whose timestamps are the frames (the reference camera).
-        frames: use the first `frames` frames (>= 2); None: all.
-
-    Raises:
-        ValueError: no IMU / ground truth, too few frames, or a frame whose timestamp is no IMU
-            timestamp (naming the frame).
-    """
-    if seq.imu is None:
-        raise ValueError(f"sequence {seq.name!r} has no IMU")
-    times = frame_times(seq, config_camera, frames)
-    t_imu = np.asarray(seq.imu.timestamps, np.float64)
-    idx = np.clip(np.searchsorted(t_imu, times), 0, len(t_imu) - 1)
-    prev = np.clip(idx - 1, 0, len(t_imu) - 1)
-    idx = np.where(np.abs(t_imu[prev] - times) < np.abs(t_imu[idx] - times), prev, idx)
-    bad = np.flatnonzero(np.abs(t_imu[idx] - times) > TIME_TOLERANCE)
-    if bad.size:
-        k = int(bad[0])
-        raise ValueError(
-            f"sequence {seq.name!r}: frame {k} at {times[k]:.9f} s has no IMU sample within "
-            f"{TIME_TOLERANCE} s (nearest {t_imu[idx[k]]:.9f} s); frames must lie on IMU samples"
-        )
-    if np.any(np.diff(idx) <= 0):
-        raise ValueError(f"sequence {seq.name!r}: two frames map to the same IMU sample")
-    gt, v0 = _interpolate_groundtruth(seq, times)
-    i0, i1 = int(idx[0]), int(idx[-1])
-    return Frames(
-        times, idx, gt, v0, t_imu[i0 : i1 + 1], np.asarray(seq.imu.gyro, np.float64)[i0 : i1 + 1],
-        np.asarray(seq.imu.accel, np.float64)[i0 : i1 + 1],
-        str(seq.metadata.get("source", "")),
-    )  # fmt: skip
-
-
-def frame_times(seq: Sequence, config_camera: str, frames: int | None = None) -> np.ndarray:
-    """(N,) float64 timestamps of the reference camera `config_camera`, the first `frames`.
-
-    Raises:
-        ValueError: `frames` < 2 or fewer than 2 frames.
-    """
-    times = np.asarray(seq.cameras[config_camera].timestamps, np.float64)
-    if frames is not None:
-        if frames < 2:
-            raise ValueError(f"frames must be >= 2, got {frames}")
-        times = times[:frames]
-    if times.shape[0] < 2:
-        raise ValueError(f"sequence {seq.name!r}: need at least 2 frames, got {times.shape[0]}")
-    return times
-
-
-def _initial_nominal(fr: Frames) -> state.NominalState:
-    return state.make_state(
-        np.asarray(fr.groundtruth.positions)[0],
-        np.asarray(fr.groundtruth.quaternions)[0],
-        velocity=fr.velocity0,
-    )
-
-
-def _start_pose(fr: Frames) -> se3.Pose:
-    """The ground-truth body-to-world pose of frame 0."""
-    return _start_pose_of(fr.groundtruth)
-
-
-def _start_pose_of(groundtruth: Trajectory) -> se3.Pose:
-    q0 = np.asarray(groundtruth.quaternions)[0]
-    return se3.Pose(
-        quaternion.to_matrix(jnp.asarray(q0)), jnp.asarray(np.asarray(groundtruth.positions)[0])
-    )
-
-
-_INS = jax.jit(lambda x0, g, a, dt: ins.integrate(x0, g, a, dt, method="euler"))
-_INITIAL_STATE = jax.jit(eskf.initial_state)  # one compilation instead of ~40 eager kernels
-
-
-IMU_BUCKET = 1000
-"""IMU steps of the INS and EKF runs are padded to a multiple of this (steps with dt = 0, which
-both skip), so sequences of similar length share one compilation."""
-
-
-def _padding(n: int) -> int:
-    return (-n) % IMU_BUCKET
-
-
-def _pad_inputs(inputs: eskf.RunInputs) -> eskf.RunInputs:
-    """Append `_padding` empty steps (dt = 0: skipped by the filter, no measurement, no clone)."""
-    pad = _padding(inputs.dt.shape[0])
-
-    # numpy on the host: eager jnp here compiled a kernel per operation on the first call.
-    def ext(x):
-        x = np.asarray(x)
-        return np.concatenate([x, np.zeros((pad, *x.shape[1:]), x.dtype)])
-
-    cov = np.asarray(inputs.z_cov)
-    eye = np.broadcast_to(np.eye(cov.shape[-1]), (pad, *cov.shape[1:]))
-    return eskf.RunInputs(
-        ext(inputs.dt),
-        ext(inputs.gyro),
-        ext(inputs.accel),
-        ext(inputs.z),
-        jnp.asarray(np.concatenate([cov, eye])),  # a transfer, not a compiled operation
-        ext(inputs.has_measurement),
-        ext(inputs.clone_after),
-    )
-
-
-def integrate_ins(fr: Frames) -> Trajectory:
-    """INS alone from the ground-truth state of frame 0 with zero biases, at the frame times."""
-    dt = np.diff(fr.imu_times)
-    pad = _padding(dt.shape[0])
-    # Padded steps have dt = 0, which `ins` skips: one compilation per IMU_BUCKET of length.
-    states = _INS(
-        _initial_nominal(fr), np.pad(fr.gyro[:-1], ((0, pad), (0, 0))),
-        np.pad(fr.accel[:-1], ((0, pad), (0, 0))), np.pad(dt, (0, pad)),
-    )  # fmt: skip
-    local = fr.imu_index - fr.imu_index[0]
-    return Trajectory(
-        fr.times, np.asarray(states.position)[local], np.asarray(states.quaternion)[local]
-    )
 
 
 def available_configs(seq: Sequence) -> tuple[str, ...]:
@@ -317,191 +153,7 @@ def available_configs(seq: Sequence) -> tuple[str, ...]:
 # --------------------------------------------------------------------------- EKF
 
 
-_EKF: dict[str, Callable] = {}
-
-
-def _ekf(model: str):
-    if model not in _EKF:
-        m = measurements.RelativePose() if model == "relative" else measurements.AbsolutePose()
-        _EKF[model] = jax.jit(
-            lambda p, i, f, g: eskf.run(p, i, f, model=m, gate=g)  # type: ignore[arg-type]
-        )
-    return _EKF[model]
-
-
-class FilterResult(NamedTuple):
-    """EKF trajectory at the frames and what happened to the measurements.
-
-    Attributes:
-        trajectory: N poses at the frame times.
-        counts: measurement counts (given, used, gated, unusable, skipped per slot; IMU steps
-            skipped).
-        outputs: the raw `eskf.RunOutputs` (two slots; padded with skipped steps at the end).
-    """
-
-    trajectory: Trajectory
-    counts: dict[str, Any]
-    outputs: eskf.RunOutputs
-
-
-def run_filter(
-    fr: Frames,
-    slots: list[VisualMeasurements],
-    *,
-    model: str = "relative",
-    params: VioParams | None = None,
-) -> FilterResult:
-    """The ESKF on the IMU with one measurement slot per VO source (module docstring).
-
-    Args:
-        fr: `prepare`d frames.
-        slots: one `VisualMeasurements` per slot (two for "union"), their covariances as the
-            EKF is to take them (`scale_measurements` applies `params.vo_variance_scale`).
-        model: "relative" (cloning, default) or "absolute" (chained VO pose).
-        params: IMU noise, initial standard deviations and gate (`msjax.vio.params`; None:
-            the defaults of the frames' data source, `params.for_source`).
-    """
-    if model not in MODELS:
-        raise ValueError(f"model must be one of {MODELS}, got {model!r}")
-    params = vio_params.for_source(fr.source) if params is None else params
-    sig = np.asarray(params.initial_sigma(), np.float64)
-    local = fr.imu_index - fr.imu_index[0]
-    steps = local[1:] - 1  # step after which frame j + 1 is reached
-    if not 1 <= len(slots) <= SLOTS:
-        raise ValueError(f"need 1 to {SLOTS} measurement slots, got {len(slots)}")
-    # Always SLOTS slots (unused ones empty): every configuration shares one compilation.
-    s = SLOTS
-    entries: list[list[Any]] = [[None] * s for _ in steps]
-    start = _start_pose(fr)
-    for j, vm in enumerate(slots):
-        if vm.z.shape[0] != steps.shape[0]:
-            raise ValueError(f"slot {j}: {vm.z.shape[0]} pairs for {len(fr.times)} frames")
-        if model == "relative":
-            zs, covs = vm.z, vm.z_cov
-        else:
-            filled = fill_constant_velocity(vm.z, vm.ok)
-            grown = np.array(vm.z_cov)
-            last = np.eye(6) * 1e-6
-            for k in range(grown.shape[0]):
-                if vm.ok[k]:
-                    last = grown[k]
-                else:
-                    grown[k] = last
-            za, ca = chain_with_covariance(start, jnp.asarray(filled), jnp.asarray(grown))
-            zs, covs = np.asarray(za), np.asarray(ca)
-        for k in np.flatnonzero(vm.ok).tolist():
-            entries[k][j] = (zs[k], covs[k])
-    clone = np.zeros(local[-1], bool)
-    if model == "relative":
-        clone[steps] = True
-    inputs = eskf.make_inputs(
-        fr.imu_times, fr.gyro, fr.accel, measurement_dim=6,
-        measurements={int(steps[k]): entries[k] for k in range(len(steps))},
-        clone_after=clone, slots=s,
-    )  # fmt: skip
-    initial = _INITIAL_STATE(_initial_nominal(fr), np.repeat(sig, 3))
-    gate = np.asarray(chi2_ppf(params.gate_probability, 6.0))
-    out = _ekf(model)(params.imu_noise, _pad_inputs(inputs), initial, gate)
-    pos = np.concatenate([np.asarray(initial.nominal.position)[None],
-                          np.asarray(out.states.position)[steps]])  # fmt: skip
-    quat = np.concatenate([np.asarray(initial.nominal.quaternion)[None],
-                           np.asarray(out.states.quaternion)[steps]])  # fmt: skip
-    has = np.asarray(inputs.has_measurement)[steps]
-    acc = np.asarray(out.accepted)[steps]
-    nis = np.asarray(out.nis)[steps]
-    status = np.asarray(out.status)[: local[-1]]
-    used = slice(0, len(slots))
-    has, acc, nis = has[:, used], acc[:, used], nis[:, used]
-    gated = has & ~acc & (nis > gate)
-    counts: dict[str, Any] = {
-        "pairs": int(len(steps)),
-        "given": has.sum(axis=0).tolist(),
-        "used": acc.sum(axis=0).tolist(),
-        "gated": gated.sum(axis=0).tolist(),
-        "unusable": (has & ~acc & ~gated).sum(axis=0).tolist(),
-        "skipped": (~has).sum(axis=0).tolist(),
-        "imu_steps_skipped": int(np.sum((status & eskf.IMU_SKIPPED) > 0)),
-    }
-    return FilterResult(Trajectory(fr.times, pos, quat), counts, out)
-
-
-def scale_measurements(vm: VisualMeasurements, params: VioParams, modality: str):
-    """`vm` with its covariances times the modality's `params.vo_variance_scale` factor."""
-    factor = float(np.asarray(params.vo_scale(modality)))
-    return vm if factor == 1.0 else vm._replace(z_cov=np.asarray(vm.z_cov) * factor)
-
-
 # --------------------------------------------------------------------------- evaluation
-
-
-def _stats(result) -> dict[str, float]:
-    return {k: float(v) for k, v in result.stats.items() if k != "sse"}
-
-
-@jax.jit
-def _metrics(ref_p, ref_q, est_p, est_q, pairs):
-    """ATE (SE(3)), RPE translation and rotation in one compiled call (one per length)."""
-    t = jnp.zeros(ref_p.shape[:1], ref_p.dtype)
-    ref, est = Trajectory(t, ref_p, ref_q), Trajectory(t, est_p, est_q)
-    return (
-        metrics.ate(ref, est, align="se3"),
-        metrics.rpe(ref, est, pairs=pairs, relation="translation"),
-        metrics.rpe(ref, est, pairs=pairs, relation="rotation_angle_deg"),
-    )
-
-
-def evaluate(reference: Trajectory, estimate: Trajectory) -> dict[str, Any]:
-    """ATE (SE(3)-aligned), RPE (consecutive frames) and drift % of one estimate (JSON-able).
-
-    Returns:
-        `{"ate": {rmse, mean, median, std, min, max} (m), "rpe": {"translation": {...} (m),
-        "rotation_deg": {...}}, "drift_percent": float or None (when the reference travels
-        less than 1 mm), "final_error_m", "final_rotation_error_deg" (the angle of
-        `R_ref⁻¹ R_est` at the last frame), "distance_m", "status": "ok"}`; a non-finite
-        estimate gives `"status": "non-finite estimate"` and None metrics.
-    """
-    p = np.asarray(estimate.positions, np.float64)
-    q = np.asarray(estimate.quaternions, np.float64)
-    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
-        return {"ate": None, "rpe": None, "drift_percent": None, "final_error_m": None,
-                "final_rotation_error_deg": None, "distance_m": None,
-                "status": "non-finite estimate"}  # fmt: skip
-    ref_p = np.asarray(reference.positions, np.float64)
-    ref_q = np.asarray(reference.quaternions, np.float64)
-    pairs = metrics.rpe_pairs(ref_p, delta=1)
-    ate, rpe_t, rpe_r = _metrics(ref_p, ref_q, p, q, pairs)
-    distance = float(np.sum(np.linalg.norm(np.diff(ref_p, axis=0), axis=1)))
-    final = float(np.linalg.norm(p[-1] - ref_p[-1]))
-    qa, qb = ref_q[-1] / np.linalg.norm(ref_q[-1]), q[-1] / np.linalg.norm(q[-1])
-    final_rotation = float(np.degrees(2.0 * np.arccos(min(1.0, abs(float(qa @ qb))))))
-    return {
-        "ate": _stats(ate),
-        "rpe": {"translation": _stats(rpe_t), "rotation_deg": _stats(rpe_r)},
-        "drift_percent": 100.0 * final / distance if distance >= 1e-3 else None,
-        "final_error_m": final,
-        "final_rotation_error_deg": final_rotation,
-        "distance_m": distance,
-        "status": "ok",
-    }
-
-
-def _failed(message: str) -> dict[str, Any]:
-    return {"ate": None, "rpe": None, "drift_percent": None, "status": f"failed: {message}"}
-
-
-def _absent(reason: str) -> dict[str, Any]:
-    """The entry of a method that cannot run on this sequence (`ABSENT_NO_IMU`, ...)."""
-    return {"ate": None, "rpe": None, "drift_percent": None, "status": reason}
-
-
-def _score(reference: Trajectory | None, estimate: Trajectory) -> dict[str, Any]:
-    """`evaluate`, or without a reference the `UNSCORED` entry (metrics None)."""
-    if reference is not None:
-        return evaluate(reference, estimate)
-    finite = all(np.all(np.isfinite(np.asarray(x))) for x in estimate[1:])
-    status = UNSCORED if finite else "non-finite estimate"
-    return {"ate": None, "rpe": None, "drift_percent": None, "final_error_m": None,
-            "final_rotation_error_deg": None, "distance_m": None, "status": status}  # fmt: skip
 
 
 def _frames_per_second(pairs: int, slots: list[VisualMeasurements]) -> float | None:
@@ -605,14 +257,14 @@ def run_sequence(
         times, groundtruth = fr.times, fr.groundtruth
         ins_traj = integrate_ins(fr)
         ins_entry = evaluate(fr.groundtruth, ins_traj)
-        start = _start_pose(fr)
+        start = start_pose(fr.groundtruth)
     else:  # VO only: the frames are the reference camera's times; no GT: start at identity
         times = frame_times(seq, reference, frames)
         groundtruth = (
-            None if seq.groundtruth is None else _interpolate_groundtruth(seq, times)[0]
+            None if seq.groundtruth is None else interpolate_groundtruth(seq, times)[0]
         )  # fmt: skip
         ins_entry = _absent(absent)
-        start = se3.identity() if groundtruth is None else _start_pose_of(groundtruth)
+        start = se3.identity() if groundtruth is None else start_pose(groundtruth)
     n = len(times)
     if params is not None and not isinstance(params, VioParams):
         raise TypeError(f"params must be a msjax.vio.params.VioParams, got {type(params).__name__}")

@@ -1,0 +1,146 @@
+"""The frames of a VIO run: frame times on the IMU grid, the IMU slice, the ground truth there.
+
+`prepare` takes a `Sequence` and its reference camera to `Frames`; the INS, the EKF
+(`msjax.vio.fusion`) and the scoring (`msjax.vio.scoring`) work on them. Frame timestamps must
+coincide with IMU timestamps (within `TIME_TOLERANCE`); the ground truth is interpolated at the
+frame times (linear / slerp, exact where they coincide).
+"""
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from msjax.data.sequence import Sequence, Trajectory
+from msjax.filters import state
+from msjax.geometry import quaternion, se3
+
+TIME_TOLERANCE = 1e-6
+"""Seconds: a frame timestamp must equal an IMU timestamp to within this."""
+
+
+class Frames(NamedTuple):
+    """The frames of a run and the IMU samples between the first and the last.
+
+    Attributes:
+        times: (N,) frame timestamps (s).
+        imu_index: (N,) index of each frame's IMU sample in `sequence.imu`.
+        groundtruth: body ground truth at the frame times (N poses).
+        velocity0: (3,) ground-truth world velocity at frame 0 (m/s; zeros if unknown).
+        imu_times: (n + 1,) IMU timestamps from frame 0 to the last frame.
+        gyro: (n + 1, 3) rad/s; accel: (n + 1, 3) m/s² (the last sample is not integrated).
+        source: `sequence.metadata["source"]`.
+    """
+
+    times: np.ndarray
+    imu_index: np.ndarray
+    groundtruth: Trajectory
+    velocity0: np.ndarray
+    imu_times: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+    source: str
+
+
+def interpolate_groundtruth(seq: Sequence, times: np.ndarray):
+    """Ground-truth poses (and velocity at times[0]) at `times`, slerp / linear in between."""
+    if seq.groundtruth is None:
+        raise ValueError(f"sequence {seq.name!r} has no ground truth")
+    gt = seq.groundtruth.trajectory
+    t = np.asarray(gt.timestamps, np.float64)
+    gt_p = np.asarray(gt.positions, np.float64)
+    gt_q = np.asarray(gt.quaternions, np.float64)
+    if times[0] < t[0] - TIME_TOLERANCE or times[-1] > t[-1] + TIME_TOLERANCE:
+        raise ValueError(
+            f"sequence {seq.name!r}: ground truth covers {t[0]:.6f}..{t[-1]:.6f} s, frames "
+            f"{times[0]:.6f}..{times[-1]:.6f} s"
+        )
+    hi = np.clip(np.searchsorted(t, times), 1, len(t) - 1)
+    lo = hi - 1
+    frac = np.clip((times - t[lo]) / np.maximum(t[hi] - t[lo], 1e-12), 0.0, 1.0)
+    # Frames on ground-truth samples (synthetic: the IMU grid) take them exactly.
+    frac = np.where(np.abs(times - t[lo]) <= TIME_TOLERANCE, 0.0, frac)
+    frac = np.where(np.abs(times - t[hi]) <= TIME_TOLERANCE, 1.0, frac)
+    pos = gt_p[lo] + frac[:, None] * (gt_p[hi] - gt_p[lo])
+    if np.all((frac == 0.0) | (frac == 1.0)):
+        quat = np.where((frac == 0.0)[:, None], gt_q[lo], gt_q[hi])
+    else:
+        quat = np.asarray(quaternion.slerp(gt_q[lo], gt_q[hi], frac))
+    vel = seq.groundtruth.velocities
+    if vel is None:
+        v0 = np.zeros(3)
+    else:
+        v = np.asarray(vel, np.float64)
+        v0 = v[lo[0]] + frac[0] * (v[hi[0]] - v[lo[0]])
+    return Trajectory(np.asarray(times, np.float64), pos, quat), v0
+
+
+def prepare(seq: Sequence, config_camera: str, frames: int | None = None) -> Frames:
+    """The frame times of camera `config_camera`, their IMU indices, the IMU slice and the GT.
+
+    Args:
+        seq: a sequence with IMU and ground truth (`run_sequence` runs without them through
+            `frame_times`).
+        config_camera: the camera whose timestamps are the frames (the reference camera).
+        frames: use the first `frames` frames (>= 2); None: all.
+
+    Raises:
+        ValueError: no IMU / ground truth, too few frames, or a frame whose timestamp is no IMU
+            timestamp (naming the frame).
+    """
+    if seq.imu is None:
+        raise ValueError(f"sequence {seq.name!r} has no IMU")
+    times = frame_times(seq, config_camera, frames)
+    t_imu = np.asarray(seq.imu.timestamps, np.float64)
+    idx = np.clip(np.searchsorted(t_imu, times), 0, len(t_imu) - 1)
+    prev = np.clip(idx - 1, 0, len(t_imu) - 1)
+    idx = np.where(np.abs(t_imu[prev] - times) < np.abs(t_imu[idx] - times), prev, idx)
+    bad = np.flatnonzero(np.abs(t_imu[idx] - times) > TIME_TOLERANCE)
+    if bad.size:
+        k = int(bad[0])
+        raise ValueError(
+            f"sequence {seq.name!r}: frame {k} at {times[k]:.9f} s has no IMU sample within "
+            f"{TIME_TOLERANCE} s (nearest {t_imu[idx[k]]:.9f} s); frames must lie on IMU samples"
+        )
+    if np.any(np.diff(idx) <= 0):
+        raise ValueError(f"sequence {seq.name!r}: two frames map to the same IMU sample")
+    gt, v0 = interpolate_groundtruth(seq, times)
+    i0, i1 = int(idx[0]), int(idx[-1])
+    return Frames(
+        times, idx, gt, v0, t_imu[i0 : i1 + 1], np.asarray(seq.imu.gyro, np.float64)[i0 : i1 + 1],
+        np.asarray(seq.imu.accel, np.float64)[i0 : i1 + 1],
+        str(seq.metadata.get("source", "")),
+    )  # fmt: skip
+
+
+def frame_times(seq: Sequence, config_camera: str, frames: int | None = None) -> np.ndarray:
+    """(N,) float64 timestamps of the reference camera `config_camera`, the first `frames`.
+
+    Raises:
+        ValueError: `frames` < 2 or fewer than 2 frames.
+    """
+    times = np.asarray(seq.cameras[config_camera].timestamps, np.float64)
+    if frames is not None:
+        if frames < 2:
+            raise ValueError(f"frames must be >= 2, got {frames}")
+        times = times[:frames]
+    if times.shape[0] < 2:
+        raise ValueError(f"sequence {seq.name!r}: need at least 2 frames, got {times.shape[0]}")
+    return times
+
+
+def initial_nominal(fr: Frames) -> state.NominalState:
+    """The ground-truth state of frame 0 with zero biases (the INS and EKF start)."""
+    return state.make_state(
+        np.asarray(fr.groundtruth.positions)[0],
+        np.asarray(fr.groundtruth.quaternions)[0],
+        velocity=fr.velocity0,
+    )
+
+
+def start_pose(groundtruth: Trajectory) -> se3.Pose:
+    """The body-to-world pose of the first sample of `groundtruth` (the start of VO chains)."""
+    q0 = np.asarray(groundtruth.quaternions)[0]
+    return se3.Pose(
+        quaternion.to_matrix(jnp.asarray(q0)), jnp.asarray(np.asarray(groundtruth.positions)[0])
+    )

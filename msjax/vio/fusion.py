@@ -1,0 +1,182 @@
+"""INS and ESKF over the frames of a run (the "ins" and "ekf" rows of `msjax.vio.pipeline`).
+
+`integrate_ins` integrates the IMU from the ground-truth state of frame 0; `run_filter` builds the
+filter's inputs with the one builder, `msjax.filters.inputs.scatter` (IMU steps and frame-pair
+measurement rows padded to buckets, so runs of similar length share one compilation), and runs
+`eskf.run_jit` with the parameters of `msjax.vio.params.VioParams`.
+"""
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from msjax.data.sequence import Trajectory
+from msjax.filters import eskf, ins, measurements
+from msjax.filters import inputs as inputs_module
+from msjax.filters.gate import chi2_ppf
+from msjax.vio import params as vio_params
+from msjax.vio.frames import Frames, initial_nominal, start_pose
+from msjax.vio.params import VioParams
+from msjax.vio.visual import VisualMeasurements, chain_with_covariance, fill_constant_velocity
+
+MODELS = ("relative", "absolute")
+
+
+SLOTS = 2
+"""Measurement slots of the EKF per frame step (two: "union" = visible + thermal)."""
+
+_INS = jax.jit(lambda x0, g, a, dt: ins.integrate(x0, g, a, dt, method="euler"))
+
+_INITIAL_STATE = jax.jit(eskf.initial_state)  # one compilation instead of ~40 eager kernels
+
+IMU_BUCKET = 1000
+"""IMU steps of the INS and EKF runs are padded to a multiple of this (steps with dt = 0, which
+both skip), so sequences of similar length share one compilation."""
+
+
+def _padding(n: int) -> int:
+    return (-n) % IMU_BUCKET
+
+
+ROW_BUCKET = 100
+"""Measurement rows (frame pairs) are padded to a multiple of this (rows past the last step,
+which `inputs.scatter` drops), for the same reason."""
+
+_SCATTER = jax.jit(inputs_module.scatter)
+
+
+def _filter_inputs(fr: Frames, steps, z, z_cov, mask, *, clone: bool) -> eskf.RunInputs:
+    """`RunInputs` of the frames' IMU and measurement rows, both padded to their buckets.
+
+    The padded IMU steps have dt = 0 (skipped by the filter, no measurement, no clone).
+    """
+    inputs_module.check_timestamps(fr.imu_times)
+    dt = np.diff(fr.imu_times)
+    n = dt.shape[0]
+    pad = _padding(n)
+    extra = (-steps.shape[0]) % ROW_BUCKET
+
+    def ext(x, count, fill=0.0):
+        x = np.asarray(x)
+        return np.concatenate([x, np.full((count, *x.shape[1:]), fill, x.dtype)])
+
+    eye = np.broadcast_to(np.eye(z.shape[-1]), (extra, *z_cov.shape[1:]))
+    return _SCATTER(
+        ext(dt, pad), ext(fr.gyro[:-1], pad), ext(fr.accel[:-1], pad),
+        ext(steps, extra, n + pad), ext(z, extra), np.concatenate([z_cov, eye]),
+        ext(mask, extra, False), np.bool_(clone),
+    )  # fmt: skip
+
+
+def integrate_ins(fr: Frames) -> Trajectory:
+    """INS alone from the ground-truth state of frame 0 with zero biases, at the frame times."""
+    dt = np.diff(fr.imu_times)
+    pad = _padding(dt.shape[0])
+    # Padded steps have dt = 0, which `ins` skips: one compilation per IMU_BUCKET of length.
+    states = _INS(
+        initial_nominal(fr), np.pad(fr.gyro[:-1], ((0, pad), (0, 0))),
+        np.pad(fr.accel[:-1], ((0, pad), (0, 0))), np.pad(dt, (0, pad)),
+    )  # fmt: skip
+    local = fr.imu_index - fr.imu_index[0]
+    return Trajectory(
+        fr.times, np.asarray(states.position)[local], np.asarray(states.quaternion)[local]
+    )
+
+
+class FilterResult(NamedTuple):
+    """EKF trajectory at the frames and what happened to the measurements.
+
+    Attributes:
+        trajectory: N poses at the frame times.
+        counts: measurement counts (given, used, gated, unusable, skipped per slot; IMU steps
+            skipped).
+        outputs: the raw `eskf.RunOutputs` (two slots; padded with skipped steps at the end).
+    """
+
+    trajectory: Trajectory
+    counts: dict[str, Any]
+    outputs: eskf.RunOutputs
+
+
+def run_filter(
+    fr: Frames,
+    slots: list[VisualMeasurements],
+    *,
+    model: str = "relative",
+    params: VioParams | None = None,
+) -> FilterResult:
+    """The ESKF on the IMU with one measurement slot per VO source (module docstring).
+
+    Args:
+        fr: `prepare`d frames.
+        slots: one `VisualMeasurements` per slot (two for "union"), their covariances as the
+            EKF is to take them (`scale_measurements` applies `params.vo_variance_scale`).
+        model: "relative" (cloning, default) or "absolute" (chained VO pose).
+        params: IMU noise, initial standard deviations and gate (`msjax.vio.params`; None:
+            the defaults of the frames' data source, `params.for_source`).
+    """
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+    params = vio_params.for_source(fr.source) if params is None else params
+    sig = np.asarray(params.initial_sigma(), np.float64)
+    local = fr.imu_index - fr.imu_index[0]
+    steps = local[1:] - 1  # step after which frame j + 1 is reached
+    if not 1 <= len(slots) <= SLOTS:
+        raise ValueError(f"need 1 to {SLOTS} measurement slots, got {len(slots)}")
+    # Always SLOTS slots (unused ones empty): every configuration shares one compilation.
+    rows = steps.shape[0]
+    z = np.zeros((rows, SLOTS, 6))
+    z_cov = np.broadcast_to(np.eye(6), (rows, SLOTS, 6, 6)).copy()
+    mask = np.zeros((rows, SLOTS), bool)
+    start = start_pose(fr.groundtruth)
+    for j, vm in enumerate(slots):
+        if vm.z.shape[0] != rows:
+            raise ValueError(f"slot {j}: {vm.z.shape[0]} pairs for {len(fr.times)} frames")
+        if model == "relative":
+            zs, covs = vm.z, vm.z_cov
+        else:
+            filled = fill_constant_velocity(vm.z, vm.ok)
+            grown = np.array(vm.z_cov)
+            last = np.eye(6) * 1e-6
+            for k in range(grown.shape[0]):
+                if vm.ok[k]:
+                    last = grown[k]
+                else:
+                    grown[k] = last
+            za, ca = chain_with_covariance(start, jnp.asarray(filled), jnp.asarray(grown))
+            zs, covs = np.asarray(za), np.asarray(ca)
+        z[:, j], z_cov[:, j], mask[:, j] = zs, covs, vm.ok
+    inputs = _filter_inputs(fr, steps, z, z_cov, mask, clone=model == "relative")
+    initial = _INITIAL_STATE(initial_nominal(fr), np.repeat(sig, 3))
+    gate = np.asarray(chi2_ppf(params.gate_probability, 6.0))
+    m = measurements.RelativePose() if model == "relative" else measurements.AbsolutePose()
+    out = eskf.run_jit(params.imu_noise, inputs, initial, model=m, gate=gate)
+    pos = np.concatenate([np.asarray(initial.nominal.position)[None],
+                          np.asarray(out.states.position)[steps]])  # fmt: skip
+    quat = np.concatenate([np.asarray(initial.nominal.quaternion)[None],
+                           np.asarray(out.states.quaternion)[steps]])  # fmt: skip
+    has = np.asarray(inputs.has_measurement)[steps]
+    acc = np.asarray(out.accepted)[steps]
+    nis = np.asarray(out.nis)[steps]
+    status = np.asarray(out.status)[: local[-1]]
+    used = slice(0, len(slots))
+    has, acc, nis = has[:, used], acc[:, used], nis[:, used]
+    gated = has & ~acc & (nis > gate)
+    counts: dict[str, Any] = {
+        "pairs": int(len(steps)),
+        "given": has.sum(axis=0).tolist(),
+        "used": acc.sum(axis=0).tolist(),
+        "gated": gated.sum(axis=0).tolist(),
+        "unusable": (has & ~acc & ~gated).sum(axis=0).tolist(),
+        "skipped": (~has).sum(axis=0).tolist(),
+        "imu_steps_skipped": int(np.sum((status & eskf.IMU_SKIPPED) > 0)),
+    }
+    return FilterResult(Trajectory(fr.times, pos, quat), counts, out)
+
+
+def scale_measurements(vm: VisualMeasurements, params: VioParams, modality: str):
+    """`vm` with its covariances times the modality's `params.vo_variance_scale` factor."""
+    factor = float(np.asarray(params.vo_scale(modality)))
+    return vm if factor == 1.0 else vm._replace(z_cov=np.asarray(vm.z_cov) * factor)
