@@ -5,7 +5,7 @@ boundary (files, arguments, containers built by hand) it is one of these excepti
 message is one line naming the input (file and line, field or frame) and what is wrong.
 
 - `InputError`: the caller's input is wrong. The command line prints the message on one line
-  and exits with code 2. Subclasses name the kind of input (`msjax.data.DataFormatError` for a
+  and exits with code 2. Subclasses name the kind of input (`DataFormatError` for a
   malformed file, `msjax.eval.AssociationError` for trajectories that do not pair up).
 - `OutputError`: an output path would overwrite or mix with something the user owns (exit 2).
 
@@ -18,8 +18,12 @@ class InputError(ValueError):
     """Bad input at the Python boundary; the message names the input and the problem."""
 
 
+class DataFormatError(InputError):
+    """A data file is malformed; the message names the file and, for text, the 1-based line."""
+
+
 class OutputError(InputError):
     """An output would overwrite or mix with a file or folder the user owns."""
 
 
-__all__ = ["InputError", "OutputError"]
+__all__ = ["DataFormatError", "InputError", "OutputError"]

@@ -57,6 +57,7 @@ from msjax.eval import metrics
 from msjax.filters import eskf, imu, measurements, state
 from msjax.filters.inputs import scatter
 from msjax.geometry import quaternion, se3, so3
+from msjax.kinematics import Kinematics
 
 MODES = ("relative", "absolute")
 
@@ -96,7 +97,7 @@ class Truth(NamedTuple):
 class _Scenario(NamedTuple):
     """Arrays shared by every run (passed to the jitted chunk, replicated over devices)."""
 
-    kinematics: imu.Kinematics  # n + 1 samples
+    kinematics: Kinematics  # n + 1 samples
     vo_index: Array  # (m,) int, state index (1..n) of each VO frame
     noise: imu.ImuNoise
     vo_sigma: Array  # (2,)
@@ -232,7 +233,7 @@ def model_of(mode: str) -> Any:
     return measurements.RelativePose() if mode == "relative" else measurements.AbsolutePose()
 
 
-def _truth_arrays(kin: imu.Kinematics):
+def _truth_arrays(kin: Kinematics):
     p = kin.positions
     steps = jnp.linalg.norm(jnp.diff(p, axis=0), axis=-1)
     return kin.timestamps[1:], p[1:], kin.quaternions[1:], kin.velocities[1:], jnp.cumsum(steps)

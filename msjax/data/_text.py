@@ -22,14 +22,10 @@ from typing import IO, NamedTuple
 
 import numpy as np
 
-from msjax.errors import InputError
+from msjax.errors import DataFormatError
 from msjax.geometry import se3
 
 PathLike = str | os.PathLike
-
-
-class DataFormatError(InputError):
-    """A data file is malformed; the message names the file and, for text, the 1-based line."""
 
 
 def _where(path: PathLike, line: int | None) -> str:

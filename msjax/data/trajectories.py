@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from msjax.filters.imu import Kinematics
 from msjax.geometry import quaternion, so3
+from msjax.kinematics import Kinematics
 
 BODY_HEIGHT = 0.25  # IMU height above the floor, metres
 
@@ -133,7 +133,7 @@ def kinematics(name: str, timestamps: Float[ArrayLike, " n"]) -> Kinematics:
     """Exact body kinematics of preset `name` ("traj1".."traj4") at `timestamps` (s, float64).
 
     Returns:
-        `msjax.filters.imu.Kinematics`: quaternions `q_wb`, positions, world velocities and
+        `msjax.kinematics.Kinematics`: quaternions `q_wb`, positions, world velocities and
         accelerations (gravity excluded), body angular velocities (rad/s), all float64 when
         x64 is enabled (evaluate in float64: the IMU simulation differentiates nothing further,
         but ground truth should be exact).

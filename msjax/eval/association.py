@@ -9,8 +9,8 @@ arrays and are pure JAX. Both mirror evo 1.x line by line (`evo/core/sync.py`
 
 import numpy as np
 
-from msjax.data.sequence import Trajectory
 from msjax.errors import InputError
+from msjax.kinematics import Trajectory
 
 
 class AssociationError(InputError):

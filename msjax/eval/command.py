@@ -24,9 +24,9 @@ import os
 import numpy as np
 
 from msjax import files
-from msjax.data.sequence import Trajectory
 from msjax.errors import InputError
 from msjax.eval import association, metrics
+from msjax.kinematics import Trajectory
 
 FORMATS = ("tum", "kitti", "euroc")
 MAX_DELTA_FRAMES = 1e9

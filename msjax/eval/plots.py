@@ -13,7 +13,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from msjax.data.sequence import Trajectory
+from msjax.kinematics import Trajectory
 
 PathLike = str | os.PathLike
 

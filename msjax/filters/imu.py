@@ -24,6 +24,7 @@ from jaxtyping import Array, ArrayLike, Float
 from msjax.filters.state import GRAVITY, constant_like
 from msjax.geometry import quaternion
 from msjax.geometry._utils import as_float, check_last_dims
+from msjax.kinematics import Kinematics
 
 STANDARD_GRAVITY = 9.80665
 """Standard gravity (m/s²) used to convert datasheet `g` / `µg` figures (ISO 80000-3)."""
@@ -139,26 +140,6 @@ ADIS16448 = ImuNoise(
 """Analog Devices ADIS16448 as calibrated for EuRoC MAV (`imu0/sensor.yaml`:
 accelerometer_noise_density, gyroscope_noise_density, accelerometer_random_walk,
 gyroscope_random_walk)."""
-
-
-class Kinematics(NamedTuple):
-    """Samples of a continuous body trajectory (what a simulator knows exactly).
-
-    Attributes:
-        timestamps: (n,) seconds, increasing.
-        quaternions: (n, 4) `q_wb`, `[w, x, y, z]`, body-to-world.
-        positions: (n, 3) `p_wb`, world frame (m).
-        velocities: (n, 3) `ṗ`, world frame (m/s).
-        accelerations: (n, 3) `p̈`, world frame (m/s²), gravity not included.
-        angular_velocities: (n, 3) `w_t`, **body frame** (rad/s), `[w_t]x = R_wbᵀ Ṙ_wb`.
-    """
-
-    timestamps: Float[Array, " n"]
-    quaternions: Float[Array, "n 4"]
-    positions: Float[Array, "n 3"]
-    velocities: Float[Array, "n 3"]
-    accelerations: Float[Array, "n 3"]
-    angular_velocities: Float[Array, "n 3"]
 
 
 class ImuMeasurements(NamedTuple):
