@@ -3,10 +3,12 @@
 Modules (one model family each; every model module exports `make` / `loss` / `evaluate`
 triples in its `MODELS` dict, the trainer's contract):
 - `layers`, `losses`: building blocks and objectives (pose loss, SSIM, balanced BCE, KL, EPE);
+  `layers` re-exports the blocks of `base` (conventions, initialisation), `conv` and `dense`;
 - `data`: training pairs of the synthetic world (`Pairs`) and TNO visible / LWIR pairs;
 - `flow` (FlowNetS, Table 2), `deepvio` (Fig. 51, Tables 2-4), `abstraction` (Fig. 87,
   Table 5), `autoencoder` (5.1, Table 6), `fusion` (FuseNet, 5.2-5.3), `fusion_pose`
-  (VoNet, LatentNet, ConvNet on FuseNet, Tables 7-9);
+  (VoNet, LatentNet, ConvNet on FuseNet, Tables 7-9); the networks of `deepvio` and
+  `abstraction` live in `deepvio_model` and `abstraction_model` (re-exported by both);
 - `train` (`fit`), `registry` (the nine `msjax train` models, their stages and recipes),
   `checkpoint` (checked `tree_serialise_leaves` files), `command` (the `msjax train`
   sub-command).
