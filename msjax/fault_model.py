@@ -15,6 +15,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 
 from msjax.errors import InputError
 from msjax.filters import eskf, gate, imu, state
+from msjax.filters.inputs import scatter
 from msjax.geometry import quaternion, so3
 
 CLASSES = (
@@ -329,18 +330,15 @@ def simulate_run(
     measured = faults.delivered & ~faults.reinit
     has = jnp.zeros((n,), bool).at[frame_steps].set(measured)
     frame_time = jnp.zeros((n,), dtype).at[frame_steps].set(t[vo_index])
-    z_full = jnp.zeros((n, 6), dtype).at[frame_steps].set(z)
     # The copy of a duplicated frame, one step later (an empty slot: the VO stride is >= 2).
     dup_steps = jnp.where(faults.duplicate, frame_steps + 1, n)  # n: dropped by `.at`
     has = has.at[dup_steps].set(True, mode="drop")
     frame_time = frame_time.at[dup_steps].set(t[vo_index], mode="drop")
-    z_full = z_full.at[dup_steps].set(z, mode="drop")
     keep = deduplicate(frame_time, has)
-    cov = jnp.diag(jnp.repeat(vo_sigma**2, 3))
-    inputs = eskf.RunInputs(
-        dt=dt, gyro=gyro, accel=accel, z=z_full,
-        z_cov=jnp.broadcast_to(cov, (n, 6, 6)),
-        has_measurement=keep,
-        clone_after=jnp.zeros((n,), bool).at[frame_steps].set(faults.delivered),
-    )  # fmt: skip
+    # Measurement rows: the frames, then their duplicates (rows at step n are dropped).
+    steps = jnp.concatenate([frame_steps, dup_steps])
+    kept = jnp.where(steps < n, keep[jnp.minimum(steps, n - 1)], False)
+    cov = jnp.broadcast_to(jnp.diag(jnp.repeat(vo_sigma**2, 3)), (2 * m, 6, 6))
+    clone = jnp.concatenate([faults.delivered, jnp.zeros((m,), bool)])
+    inputs = scatter(dt, gyro, accel, steps, jnp.concatenate([z, z]), cov, kept, clone)
     return inputs, initial, faults, has
