@@ -23,8 +23,8 @@ import numpy as np  # noqa: E402
 from _common import loop_kernels, machine, write_results  # noqa: E402
 from jax import lax  # noqa: E402
 
-from msjax import montecarlo  # noqa: E402
 from msjax.filters import eskf, measurements  # noqa: E402
+from msjax.studies import montecarlo  # noqa: E402
 
 
 def _timed(fn, *args, repeats=3):

@@ -2,10 +2,10 @@
 
     python benchmarks/faults.py [--runs 10000] [--seconds 3] [--rate 100] [--chunk 256]
 
-Simulated IMU + relative-pose VO on traj1 (`msjax.montecarlo.study(..., faults=...)`, the fault
-model of `msjax.faults`), one compiled chunk function for all classes. Prints the per-class
-table and the acceptance checks (0 non-finite, 0 divergences, every class with gross faults
-rejected >= 95%, fault-free ANEES inside its 95% chi-square band) and writes
+Simulated IMU + relative-pose VO on traj1 (`msjax.studies.montecarlo.study(..., faults=...)`, the
+fault model of `msjax.studies.faults`), one compiled chunk function for all classes. Prints the
+per-class table and the acceptance checks (0 non-finite, 0 divergences, every class with gross
+faults rejected >= 95%, fault-free ANEES inside its 95% chi-square band) and writes
 `benchmarks/results/faults.json` with the wall times and the machine description.
 """
 
@@ -18,7 +18,7 @@ jax.config.update("jax_enable_x64", True)
 
 from _common import machine, write_results  # noqa: E402
 
-from msjax import faults, montecarlo  # noqa: E402
+from msjax.studies import faults, montecarlo  # noqa: E402
 
 
 def main() -> int:

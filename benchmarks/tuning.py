@@ -22,8 +22,8 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 from _common import machine, write_results  # noqa: E402
 
-from msjax import montecarlo  # noqa: E402
 from msjax.filters import eskf, imu, tuning  # noqa: E402
+from msjax.studies import montecarlo  # noqa: E402
 
 QUIET = imu.ImuNoise(0.02, 2e-3, 1e-3, 1e-4)
 WALK = imu.ImuNoise(0.02, 2e-3, 1e-2, 1e-3)

@@ -340,14 +340,14 @@ def test_error_convention(monkeypatch, capsys):
         (BrokenPipeError(), 0, None),
     ]  # fmt: skip
     for exc, code, start in cases:
-        monkeypatch.setattr(cli, "_info", raising(exc))
+        monkeypatch.setattr(cli.app, "info", raising(exc))
         got, err = _exit(["info"], capsys)
         assert got == code, exc
         if start is None:
             assert err == ""
         else:
             assert _one_line(err).startswith(start), err
-    monkeypatch.setattr(cli, "_info", raising(RuntimeError("boom")))
+    monkeypatch.setattr(cli.app, "info", raising(RuntimeError("boom")))
     assert "--debug" in _exit(["info"], capsys)[1]
     code, err = _exit(["--debug", "info"], capsys)
     assert code == 1 and "Traceback" in err and "RuntimeError: boom" in err

@@ -1,4 +1,4 @@
-"""Tests of msjax.faults and `montecarlo.study(..., faults=...)` (issue 13 item 6)."""
+"""Tests of msjax.studies.faults and `montecarlo.study(..., faults=...)` (issue 13 item 6)."""
 
 import argparse
 import json
@@ -8,10 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from msjax import faults, montecarlo, montecarlo_command
+from msjax.cli import montecarlo as montecarlo_command
 from msjax.data import trajectories
 from msjax.errors import InputError
 from msjax.filters import eskf, imu, measurements
+from msjax.studies import faults, montecarlo
 
 # Short flights keep the study small: 27 runs (3 per class) of 2 s at 100 Hz IMU / 10 Hz VO,
 # one compilation of the shared chunk function for the study and the command.

@@ -1,4 +1,4 @@
-"""Tests of msjax.montecarlo: consistency, the sharded path, the command, bad arguments."""
+"""Tests of msjax.studies.montecarlo: consistency, the sharded path, the command, bad arguments."""
 
 import argparse
 import json
@@ -11,8 +11,10 @@ import jax
 import numpy as np
 import pytest
 
-from msjax import files, montecarlo, montecarlo_command
+from msjax import files
+from msjax.cli import montecarlo as montecarlo_command
 from msjax.errors import InputError
+from msjax.studies import montecarlo
 
 # Short runs (brief: 10 s at 100 Hz IMU, 10 Hz VO) keep the 200-run study in one vmapped call.
 SETTINGS = {"seconds": 10.0, "imu_rate": 100.0, "vo_rate": 10.0}
@@ -78,7 +80,7 @@ def test_consistency_absolute_overconfident(relative_report):
 _SHARDED = textwrap.dedent(
     """
     import json, jax
-    from msjax import montecarlo
+    from msjax.studies import montecarlo
     assert len(jax.devices()) == 4, jax.devices()
     r = montecarlo.study(jax.random.key(7), num_runs=6, seconds=2.0, imu_rate=100.0,
                          vo_rate=10.0, chunk_size=3, progress=False)

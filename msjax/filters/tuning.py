@@ -83,7 +83,7 @@ def as_batch(data: Any) -> Batch:
     """A `Batch` from `(inputs, initial, truth)` or a list of such triples (stacked).
 
     `truth` is a (n, 3) / (runs, n, 3) position array or anything with a `positions` field
-    (e.g. `msjax.montecarlo.Truth`). Raises `ValueError` on an empty list or bad shapes.
+    (e.g. `msjax.studies.montecarlo.Truth`). Raises `ValueError` on an empty list or bad shapes.
     """
     if isinstance(data, list):
         if not data:

@@ -11,8 +11,8 @@ from evo.core import sync
 from evo.tools import file_interface
 
 from msjax import cli, files
+from msjax.cli import evaluate as command
 from msjax.errors import InputError
-from msjax.eval import command
 
 
 def _run(argv):

@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from msjax import montecarlo
 from msjax.filters import eskf, imu, tuning
+from msjax.studies import montecarlo
 
 STEPS = 20  # L-BFGS steps (line-searched); Adam needs > 50 for the bias walks
 

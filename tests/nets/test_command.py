@@ -1,4 +1,4 @@
-"""Tests of `msjax train` (`msjax.nets.command`), which runs `registry.run` end to end."""
+"""Tests of `msjax train` (`msjax.cli.train`), which runs `registry.run` end to end."""
 
 import json
 import subprocess
@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from msjax import cli, files
-from msjax.nets import checkpoint, command, registry
+from msjax.cli import train as command
+from msjax.nets import checkpoint, registry
 from tests.nets import test_train as tt
 
 TINY_RECIPE = registry.Recipe(("traj1-none-empty",), 2.0, (96, 72), 8, 3e-2, 20, every=10)

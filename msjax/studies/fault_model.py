@@ -1,8 +1,8 @@
-"""The fault model of `msjax.faults`: fault classes, their options, the draw and the injection.
+"""The fault model of `msjax.studies.faults`: fault classes, options, the draw and the injection.
 
 `FaultOptions` validates the sizes and builds the per-class `FaultParams`; `draw` samples one
 run's `FaultDraw`; `simulate_run` injects it into the run's filter inputs (the fault classes and
-their handling by the filter are described in `msjax.faults`).
+their handling by the filter are described in `msjax.studies.faults`).
 """
 
 import dataclasses

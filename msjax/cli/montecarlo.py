@@ -1,9 +1,9 @@
-"""`msjax montecarlo`: the command line of the Monte-Carlo studies (`msjax.montecarlo`).
+"""`msjax montecarlo`: the command line of the Monte-Carlo studies (`msjax.studies.montecarlo`).
 
 The drift and consistency study prints ANEES with its band, the final position error and the
 time per run, and writes JSON (`--json`) and PNG plots (`--plot`); `--faults` runs the fault
-study (`msjax.faults`) and prints one row per fault class. Outputs are checked before any work
-and written atomically; a file msjax did not write is replaced only with `--overwrite`.
+study (`msjax.studies.faults`) and prints one row per fault class. Outputs are checked before
+any work and written atomically; a file msjax did not write is replaced only with `--overwrite`.
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ from typing import Any
 import jax
 import numpy as np
 
-from msjax import faults as fault_injection
 from msjax import files
 from msjax.errors import InputError
-from msjax.montecarlo import StudyResult, study
+from msjax.studies import faults as fault_injection
+from msjax.studies.montecarlo import StudyResult, study
 
 MAX_RUNS = 1_000_000
 """Most `--runs` (and `--chunk`): a million 30 s runs already take hours and gigabytes."""

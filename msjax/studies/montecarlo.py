@@ -29,11 +29,11 @@ before `study` (e.g. one process per host under SLURM or with
 `coordinator_address=..., num_processes=..., process_id=...`); `jax.devices()` then lists the
 devices of all hosts and the same code shards over all of them.
 
-Faults (`study(..., faults=FaultOptions(...))`, `msjax montecarlo --faults`; `msjax.faults`):
-the runs are split evenly over the fault classes (contiguous run indices, so run r is the same
-run whatever the class count's chunking), each class's runs drawing their faults from their own
-key inside the one jitted chunk function that all classes share (the class is a traced
-`FaultParams`). The filter runs with the chi-square gate and the IMU limits of the options.
+Faults (`study(..., faults=FaultOptions(...))`, `msjax montecarlo --faults`,
+`msjax.studies.faults`): the runs are split evenly over the fault classes (contiguous run indices,
+so run r is the same run whatever the class count's chunking), each class's runs drawing their
+faults from their own key inside the one jitted chunk function that all classes share (the class is
+a traced `FaultParams`). The filter runs with the chi-square gate and the IMU limits of the options.
 """
 
 from __future__ import annotations
@@ -50,7 +50,6 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from msjax import faults as fault_injection
 from msjax.data import synthetic, trajectories
 from msjax.errors import InputError
 from msjax.eval import metrics
@@ -58,6 +57,7 @@ from msjax.filters import eskf, imu, measurements, state
 from msjax.filters.inputs import scatter
 from msjax.geometry import quaternion, se3, so3
 from msjax.kinematics import Kinematics
+from msjax.studies import faults as fault_injection
 
 MODES = ("relative", "absolute")
 
@@ -418,7 +418,7 @@ def study(
         chunk_size: runs per jitted call (rounded up to a multiple of the device count).
         progress: tqdm bar over the chunks.
         devices: devices to shard over; default `jax.devices()` (module docstring).
-        faults: None, or a `msjax.faults.FaultOptions`: the runs are split over its classes
+        faults: None, or a `msjax.studies.faults.FaultOptions`: the runs are split over its classes
             and a `FaultStudyResult` is returned (module docstring; relative mode only).
 
     Returns:

@@ -33,8 +33,9 @@ static: faults are masks over the n IMU steps and the m VO frames of the fault-f
 
 Only the relative-pose (stochastic cloning) VO model is supported.
 
-The fault model (`FaultOptions`, `draw`, `simulate_run`, ...) lives in `msjax.fault_model` and is
-re-exported here; this module holds a fault study's per-run and per-class statistics.
+The fault model (`FaultOptions`, `draw`, `simulate_run`, ...) lives in
+`msjax.studies.fault_model` and is re-exported here; this module holds a fault study's per-run
+and per-class statistics.
 """
 
 from typing import NamedTuple
@@ -45,7 +46,8 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from msjax.eval import metrics
-from msjax.fault_model import (
+from msjax.filters import eskf
+from msjax.studies.fault_model import (
     CLASSES,
     POSE_DOF,
     FaultDraw,
@@ -55,7 +57,6 @@ from msjax.fault_model import (
     draw,
     simulate_run,
 )
-from msjax.filters import eskf
 
 DIVERGENCE_SIGMAS = 30.0
 """A run diverged when a position error component exceeds 10 x its own 3-sigma (or non-finite)."""

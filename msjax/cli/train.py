@@ -46,7 +46,7 @@ _MAIN_METRIC = ("pose_error_t", "epe", "epe_visible", "loss", "ssim_loss", "pose
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register the `train` sub-command on an argparse `subparsers` object (`func=run_command`)."""
-    from msjax.cli import duration_float, finite_float, positive_int, seed_int
+    from msjax.cli.args import duration_float, finite_float, positive_int, seed_int
     from msjax.nets.registry import REGISTRY
 
     p = subparsers.add_parser(

@@ -1,0 +1,215 @@
+"""The commands `msjax info`, `ransac`, `simulate` and `run` (the others have a module each:
+`msjax.cli.evaluate`, `montecarlo`, `train`)."""
+
+import argparse
+import json
+import os
+import platform
+import sys
+
+from msjax.cli.args import one_line
+from msjax.errors import InputError
+
+
+def info(args: argparse.Namespace) -> int:
+    import jax
+
+    import msjax
+
+    packages: dict[str, str] = {}
+    for name in ("jax", "jaxlib", "equinox", "optimistix", "optax", "numpy", "cv2"):
+        try:
+            module = __import__(name)
+            packages[name] = getattr(module, "__version__", "?")
+        except ImportError:
+            packages[name] = "missing"
+    info = {
+        "msjax": msjax.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "devices": [str(d) for d in jax.devices()],
+        "x64": bool(jax.config.read("jax_enable_x64")),
+    }
+    if args.json:
+        print(json.dumps({**info, "packages": packages}, indent=2))
+    else:
+        for key, value in info.items():
+            print(f"{key:>12}: {value}")
+        for pkg, version in packages.items():
+            print(f"{pkg:>12}: {version}")
+    return 0
+
+
+def ransac(args: argparse.Namespace) -> int:
+    from msjax.geometry import _study
+
+    report = _study.pnp_ransac_study(
+        trials=args.trials,
+        num_points=args.points,
+        outlier_ratio=args.outliers,
+        noise_px=args.noise,
+        num_hypotheses=args.hypotheses,
+        threshold_px=args.threshold,
+        seed=args.seed,
+    )
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(_study.format_report(report))
+    return 0
+
+
+def simulate(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from msjax import files
+    from msjax.data import euroc, synthetic
+
+    files.check_output_dir(args.out, command="simulate", overwrite=args.overwrite)
+    with tempfile.TemporaryDirectory() as scratch:
+        # Frames are rendered once into the cache (or a scratch cache), then copied out by the
+        # writer, so each 4-camera frame is rendered exactly once.
+        previous = os.environ.get("MSJAX_CACHE")
+        if args.no_cache:
+            os.environ["MSJAX_CACHE"] = scratch
+        try:
+            seq = synthetic.sequence(
+                args.name, seed=args.seed, duration=args.duration, resolution=args.resolution
+            )
+            synthetic.render_all(seq, progress=not args.quiet)
+            # The folder is written beside its place, then renamed into it: an interrupted
+            # write leaves no half folder, and no earlier run's files sit beside the new ones.
+            with files.atomic_dir(args.out, command="simulate", overwrite=args.overwrite) as tmp:
+                euroc.write_sequence(seq, tmp)
+            base = os.path.join(args.out, "mav0")
+        finally:
+            if args.no_cache:
+                if previous is None:
+                    os.environ.pop("MSJAX_CACHE", None)
+                else:
+                    os.environ["MSJAX_CACHE"] = previous
+    cams = ", ".join(f"{n} {c.resolution[0]}x{c.resolution[1]}" for n, c in seq.cameras.items())
+    n_frames = len(next(iter(seq.cameras.values())).timestamps)
+    imu = seq.imu.num_samples if seq.imu is not None else 0
+    print(f"wrote {seq.name} (seed {args.seed}) to {base}")
+    print(f"  {n_frames} frames of {cams}; {imu} IMU samples; ground truth at the IMU rate")
+    for modality, (t0, t1) in seq.metadata.get("interference", {}).items():  # type: ignore[attr-defined]
+        print(f"  {modality} interference from {t0:.1f} s to {t1:.1f} s")
+    return 0
+
+
+RUN_SEQUENCE = "traj1-none-empty"
+
+
+RUN_DURATION = 8.0  # seconds: the whole default run takes a few minutes on 2 cores
+
+
+def _config_list(values: list[str] | None) -> list[str] | None:
+    """The names of repeated / comma-separated `--config` values; None when not given (all),
+    an empty list when given but naming nothing (`--config ""`, refused by `_run`)."""
+    if values is None:
+        return None
+    out: list[str] = []
+    for v in values:
+        out += [c.strip() for c in v.split(",") if c.strip()]
+    return out
+
+
+def _persistent_compilation_cache() -> None:
+    """Keep compiled XLA programs under the msjax cache (`<cache>/jax`), so that a second
+    `msjax run` skips most of the first one's compilation; not when `MSJAX_CACHE=off` or when
+    the user has set `jax_compilation_cache_dir` already."""
+    import jax
+
+    from msjax.data import synthetic
+
+    root = synthetic.cache_root()
+    if root is None or getattr(jax.config, "jax_compilation_cache_dir", None):
+        return
+    jax.config.update("jax_compilation_cache_dir", str(root / "jax"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def run(args: argparse.Namespace) -> int:
+    from msjax import files
+    from msjax.data import euroc, kitti, synthetic
+    from msjax.vio import pipeline, report
+
+    configs = _config_list(args.config)
+    if args.config is not None and not configs:
+        valid = ", ".join(pipeline.CONFIGS)
+        raise InputError(f"--config {','.join(args.config)!r}: names no configuration; "
+                         f"valid: {valid} (or leave --config out for all)")  # fmt: skip
+    for c in configs or ():
+        if c not in pipeline.CONFIGS:
+            raise InputError(f"unknown --config {c!r}; valid: {', '.join(pipeline.CONFIGS)}")
+    for flag, folder in (("--euroc", args.euroc), ("--kitti", args.kitti)):
+        if folder is not None and not os.path.isdir(folder):
+            raise InputError(f"{flag} {folder}: not a folder")
+    params = None
+    if args.params is not None:
+        from msjax.vio import params as vio_params
+
+        if not os.path.isfile(args.params):
+            raise InputError(f"--params {args.params}: no such file")
+        try:
+            params = vio_params.load(args.params)
+        except ValueError as e:
+            raise InputError(f"--params {args.params}: {one_line(e)}") from None
+    # Outputs are checked before the work: a long run never ends with an error about them.
+    inputs = [args.euroc, args.kitti, args.params]
+    files.check_output_dir(args.out, command="run", overwrite=args.overwrite, inputs=inputs)
+    if args.json is not None:
+        files.check_output_file(args.json, what="--json", overwrite=args.overwrite,
+                                inputs=inputs)  # fmt: skip
+        if files.is_inside(args.json, args.out):
+            raise InputError(f"--json {args.json}: is inside --out {args.out}, which already "
+                             "holds summary.json")  # fmt: skip
+    if args.euroc is not None:
+        seq = euroc.read_sequence(args.euroc)
+        # Without imu0/ or ground truth the run is VO only / unscored (msjax.vio.pipeline);
+        # present but too short to run on (a header-only csv): said here, naming the data.
+        counts = []
+        if seq.imu is not None:
+            counts.append(("imu0/data.csv: IMU samples", seq.imu.num_samples))
+        if seq.groundtruth is not None:
+            counts.append(("ground truth: poses", seq.groundtruth.trajectory.num_poses))
+        for what, count in counts:
+            if count < 2:
+                raise InputError(f"--euroc {args.euroc}: {what}: {count}, at least 2 are needed")
+    elif args.kitti is not None:
+        seq = kitti.read_odometry(args.kitti)
+    else:
+        duration = RUN_DURATION if args.duration is None else args.duration
+        seq = synthetic.sequence(
+            args.sequence, seed=args.seed, duration=duration, resolution=args.resolution
+        )
+    if configs is None:
+        configs = list(pipeline.available_configs(seq))
+    if params is not None and seq.imu is None:
+        raise InputError(f"--params {args.params}: sequence {seq.name!r} has no IMU, so no "
+                         "filter runs (VO only); leave --params out")  # fmt: skip
+    _persistent_compilation_cache()
+    # Every source `msjax run` reads has an IMU preset or no IMU (`params.PRESETS`).
+    result = pipeline.run_sequence(
+        seq, configs, frames=args.frames, seed=args.seed, progress=not args.quiet,
+        model=args.model, workers=args.workers, params=params,
+    )  # fmt: skip
+    print(report.format_table(result))
+    with files.atomic_dir(args.out, command="run", overwrite=args.overwrite,
+                          inputs=inputs) as tmp:  # fmt: skip
+        written = report.write_outputs(result, tmp)
+    if args.json is not None:
+        files.atomic_write(args.json, report.summary_json(result))
+        written.append(args.json)
+    print(f"wrote {len(written)} files to {args.out}")
+    if not report.any_measured(result):
+        bad = result.get("input_errors") or {}
+        if bad:  # nothing measured because an input is bad (an undecodable image): exit 2
+            config, message = next(iter(bad.items()))
+            raise InputError(f"{message} (configuration {config}; no configuration produced a "
+                             "VO or EKF estimate)")  # fmt: skip
+        print("msjax run: no configuration produced a VO or EKF estimate from any measurement",
+              file=sys.stderr)  # fmt: skip
+        return 1
+    return 0
