@@ -16,14 +16,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from msjax.filters.eskf import FilterState
-from msjax.geometry import quaternion
-
-
-def _rotation_error(z_rotvec: Array, predicted_rotvec: Array) -> Array:
-    """`Log(R̂ᵀ R_z)` for rotation vectors, through quaternions (angle in [0, pi])."""
-    q_hat = quaternion.exp(predicted_rotvec)
-    q_z = quaternion.exp(z_rotvec)
-    return quaternion.log(quaternion.multiply(quaternion.conjugate(q_hat), q_z))
+from msjax.geometry import quaternion, se3
 
 
 class MeasurementModel(eqx.Module):
@@ -60,10 +53,7 @@ class AbsolutePose(MeasurementModel):
         return jnp.concatenate([x.position, quaternion.log(x.quaternion)])
 
     def residual(self, z: Array, prediction: Array) -> Array:
-        z = jnp.asarray(z)
-        return jnp.concatenate(
-            [z[:3] - prediction[:3], _rotation_error(z[3:], prediction[3:])]
-        )
+        return se3.vector_boxminus(z, prediction)
 
 
 class RelativePose(MeasurementModel):
@@ -84,10 +74,7 @@ class RelativePose(MeasurementModel):
         return jnp.concatenate([t, rot])
 
     def residual(self, z: Array, prediction: Array) -> Array:
-        z = jnp.asarray(z)
-        return jnp.concatenate(
-            [z[:3] - prediction[:3], _rotation_error(z[3:], prediction[3:])]
-        )
+        return se3.vector_boxminus(z, prediction)
 
 
 class Velocity(_VectorModel):

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from msjax.geometry.problems import DEFAULT_CAMERA, pose_errors, random_pnp_problems
+from msjax.geometry.problems import DEFAULT_CAMERA, random_pnp_problems, solution_errors
 from msjax.geometry.ransac import RansacStatus, pnp_ransac
 
 CAMERA = DEFAULT_CAMERA
@@ -47,7 +47,7 @@ def pnp_ransac_study(
     result = jax.block_until_ready(run(*args))
     solve_s = time.perf_counter() - start
 
-    rot_deg, t_pct = pose_errors(problems, result.pose.rotation, result.pose.translation)
+    rot_deg, t_pct = solution_errors(problems, result.pose.rotation, result.pose.translation)
     ok = np.asarray(result.status == RansacStatus.successful)
     success = ok & (rot_deg < 0.5) & (t_pct < 1.0)
     found = np.asarray(result.inliers) & problems.inliers

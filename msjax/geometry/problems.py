@@ -91,7 +91,7 @@ def random_pnp_problems(
     return PnPProblems(points_w, pixels, inliers, rot, t, z.mean(axis=1))
 
 
-def pose_errors(
+def solution_errors(
     problems: PnPProblems, rotation: np.ndarray, translation: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Rotation error (degrees, geodesic) and translation error (% of mean depth) per problem."""

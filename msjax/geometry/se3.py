@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from msjax.errors import InputError
-from msjax.geometry import so3
+from msjax.geometry import quaternion, so3
 from msjax.geometry._utils import as_float, check_last_dims, matvec
 
 
@@ -102,6 +102,49 @@ def log(pose: Pose) -> Float[Array, "*b 6"]:
 def relative(a: Pose, b: Pose) -> Pose:
     """`T_ab = T_wa⁻¹ · T_wb`: pose of frame b in frame a, given both in a common frame w."""
     return compose(inverse(a), b)
+
+
+def boxminus(a: Pose, b: Pose) -> Float[Array, "*b 6"]:
+    """`a ⊖ b = [t_a - t_b, Log(R_bᵀ R_a)]`: the error of pose a from pose b in the ESKF's
+    convention (`msjax.filters.state`: translation in the common frame, rotation right).
+
+    The inverse of `b ⊕ δ = Pose(R_b Exp(δ_θ), t_b + δ_t)`; e.g. a filter's error from the truth
+    is `boxminus(truth, estimate)`.
+    """
+    a, b = _checked(a, "a"), _checked(b, "b")
+    rel = jnp.swapaxes(b.rotation, -1, -2) @ a.rotation
+    return jnp.concatenate([a.translation - b.translation, so3.log(rel)], axis=-1)
+
+
+def vector_boxplus(
+    z: Float[ArrayLike, "*b 6"], d: Float[ArrayLike, "*b 6"]
+) -> Float[Array, "*b 6"]:
+    """`z ⊕ d = [t + d_t, Log(Exp(r) Exp(d_θ))]` for a pose vector `z = [t, r = Log R]`.
+
+    Pose vectors are the measurement space of `msjax.filters.measurements` (`AbsolutePose`,
+    `RelativePose`) and of the VO; the rotation is composed through quaternions (angle in
+    [0, pi]).
+    """
+    z, d = as_float(z), as_float(d)
+    check_last_dims("z", z, (6,))
+    check_last_dims("d", d, (6,))
+    q = quaternion.multiply(quaternion.exp(z[..., 3:]), quaternion.exp(d[..., 3:]))
+    return jnp.concatenate([z[..., :3] + d[..., :3], quaternion.log(q)], axis=-1)
+
+
+def vector_boxminus(
+    a: Float[ArrayLike, "*b 6"], b: Float[ArrayLike, "*b 6"]
+) -> Float[Array, "*b 6"]:
+    """`a ⊖ b = [t_a - t_b, Log(Exp(r_b)ᵀ Exp(r_a))]` for pose vectors, so `b ⊕ (a ⊖ b) = a`.
+
+    The innovation of the pose measurement models (`z ⊖ h(x̂)`).
+    """
+    a, b = as_float(a), as_float(b)
+    check_last_dims("a", a, (6,))
+    check_last_dims("b", b, (6,))
+    q_b, q_a = quaternion.exp(b[..., 3:]), quaternion.exp(a[..., 3:])
+    rot = quaternion.log(quaternion.multiply(quaternion.conjugate(q_b), q_a))
+    return jnp.concatenate([a[..., :3] - b[..., :3], rot], axis=-1)
 
 
 def adjoint(pose: Pose) -> Float[Array, "*b 6 6"]:

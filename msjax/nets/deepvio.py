@@ -80,7 +80,7 @@ def _vmap_flows(model: DeepVIO, state: eqx.nn.State, batch: Pairs) -> Float[Arra
 
 
 def _pose_metrics(pred: Float[Array, "n 6"], target: ArrayLike) -> dict[str, Float[Array, ""]]:
-    et, er = losses.pose_errors(pred, target)
+    et, er = losses.vector_errors(pred, target)
     return {
         "pose": losses.pose_loss(pred, target, LAMBDA),
         "pose_error_t": jnp.mean(et),

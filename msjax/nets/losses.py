@@ -40,7 +40,7 @@ def safe_norm(x: Float[ArrayLike, "*b d"], axis: int = -1) -> Float[Array, "*b"]
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
 
-def pose_errors(
+def vector_errors(
     pred: Float[ArrayLike, "*b 6"], target: Float[ArrayLike, "*b 6"]
 ) -> tuple[Float[Array, "*b"], Float[Array, "*b"]]:
     """Per-sample translation and rotation errors `(||t̂ - t||_2 (m), ||r̂ - r||_2 (rad))`.
@@ -70,7 +70,7 @@ def pose_loss(
     Returns:
         A float32 scalar; its gradient is finite (zero) where the error is exactly zero.
     """
-    et, er = pose_errors(pred, target)
+    et, er = vector_errors(pred, target)
     return jnp.mean(et + jnp.asarray(lam, DTYPE) * er)
 
 
@@ -89,7 +89,7 @@ def pose_terms(
     """
     target = _f32(target)
     total = pose_loss(pred, target, lam)
-    et, er = pose_errors(pred, target)
+    et, er = vector_errors(pred, target)
     return total, {"pose": total, "pose_t": jnp.mean(et), "pose_r": jnp.mean(er)}
 
 
@@ -105,8 +105,8 @@ def pose_metrics(
     (the pose models' `evaluate`).
     """
     target = _f32(target)
-    et, er = pose_errors(pred, target)
-    zt, zr = pose_errors(jnp.zeros_like(target), target)
+    et, er = vector_errors(pred, target)
+    zt, zr = vector_errors(jnp.zeros_like(target), target)
     loss = {} if lam is None else {"pose": pose_loss(pred, target, lam)}
     return {**loss, "pose_error_t": jnp.mean(et), "pose_error_r": jnp.mean(er),
             "zero_motion_t": jnp.mean(zt), "zero_motion_r": jnp.mean(zr)}  # fmt: skip

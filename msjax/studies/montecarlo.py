@@ -287,12 +287,12 @@ def simulate_runs(
     return inputs, initial, Truth(t, p, q, v, dist, ab, wb)
 
 
-def pose_errors(states: state.NominalState, positions: Array, quaternions: Array):
-    """Pose error `[p - p̂, Log(R̂ᵀ R)]` (..., 6) and heading (yaw) error magnitude (..., ) rad."""
+def pose_and_heading_errors(states: state.NominalState, positions: Array, quaternions: Array):
+    """Pose error `truth ⊖ estimate = [p - p̂, Log(R̂ᵀ R)]` (..., 6) (`se3.boxminus`) and the
+    heading (yaw) error magnitude (..., ) rad."""
     r_est = quaternion.to_matrix(states.quaternion)
     r_true = quaternion.to_matrix(quaternions)
-    dtheta = so3.log(jnp.swapaxes(r_est, -1, -2) @ r_true)
-    e = jnp.concatenate([positions - states.position, dtheta], axis=-1)
+    e = se3.boxminus(se3.Pose(r_true, positions), se3.Pose(r_est, states.position))
     yaw_est = jnp.arctan2(r_est[..., 1, 0], r_est[..., 0, 0])
     yaw_true = jnp.arctan2(r_true[..., 1, 0], r_true[..., 0, 0])
     d = yaw_est - yaw_true
@@ -307,7 +307,7 @@ def _chunk_fn(mode: str, model):
         inputs, initial, _, _ = _simulate_one(jax.random.fold_in(key, index), scen, mode)
         out = eskf.run(params, inputs, initial, model=model)
         kin = scen.kinematics
-        e, heading = pose_errors(out.states, kin.positions[1:], kin.quaternions[1:])
+        e, heading = pose_and_heading_errors(out.states, kin.positions[1:], kin.quaternions[1:])
         nees = metrics.nees(e, out.pose_covariance)
         return {
             "position_error": jnp.linalg.norm(e[:, :3], axis=-1),
@@ -508,7 +508,7 @@ def _fault_chunk_fn():
         out = eskf.run(params, inputs, initial, model=model, gate=guards[0],
                        imu_limits=(guards[1], guards[2]), hold_skipped=True)  # fmt: skip
         kin = scen.kinematics
-        e, _ = pose_errors(out.states, kin.positions[1:], kin.quaternions[1:])
+        e, _ = pose_and_heading_errors(out.states, kin.positions[1:], kin.quaternions[1:])
         return fault_injection.summarize_run(out, e, draw, delivered, inputs, scen.vo_index - 1)
 
     return jax.vmap(one, in_axes=(None, 0, None, None, None, None))

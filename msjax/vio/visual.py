@@ -37,7 +37,6 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from msjax.data.sequence import Sequence
-from msjax.filters import measurements
 from msjax.geometry import se3, so3
 
 BATCH = 32
@@ -190,11 +189,6 @@ def chain_with_covariance(start: se3.Pose, zs: Array, covs: Array):
     cov0 = jnp.zeros((6, 6), zs.dtype)
     _, (z_abs, cov_abs) = jax.lax.scan(step, (start, cov0), (zs, covs))
     return z_abs, cov_abs
-
-
-def _boxplus_z(z: Array, d: Array) -> Array:
-    """`z ⊕ d` in the RelativePose convention: translation + d, rotation `R_z Exp(d_θ)`."""
-    return jnp.concatenate([z[:3] + d[:3], so3.log(so3.exp(z[3:]) @ so3.exp(d[3:]))])
 
 
 # --------------------------------------------------------------------------- gyro check
@@ -581,10 +575,9 @@ def reference_camera(seq: Sequence, config: str) -> str:
 @jax.jit
 def _fuse_pairs(za: Array, ca: Array, zb: Array, cb: Array, gate: Array):
     """Vmapped over pairs: information-weighted mean of a and b (linearised at a), its NIS."""
-    model = measurements.RelativePose()
 
     def one(za, ca, zb, cb):
-        r = model.residual(zb, za)
+        r = se3.vector_boxminus(zb, za)
         s = ca + cb
         chol = jnp.linalg.cholesky(s)
         ok = jnp.all(jnp.isfinite(chol))
@@ -592,7 +585,7 @@ def _fuse_pairs(za: Array, ca: Array, zb: Array, cb: Array, gate: Array):
         white = jax.scipy.linalg.solve_triangular(chol, r, lower=True)
         nis = jnp.where(ok, jnp.sum(white * white), jnp.inf)
         gain = jax.scipy.linalg.cho_solve((chol, True), ca.T).T  # Ca S⁻¹ (S symmetric)
-        fused = _boxplus_z(za, gain @ r)
+        fused = se3.vector_boxplus(za, gain @ r)
         smaller_a = jnp.trace(ca) <= jnp.trace(cb)
         return jnp.where(nis <= gate, fused, jnp.where(smaller_a, za, zb))
 

@@ -163,3 +163,21 @@ def test_compose_covariance_matches_the_jacobians_by_jacfwd(rng):
     got = se3.compose_covariance(ca, r_a, t, dr, cm)
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-13)
     np.testing.assert_array_equal(got, tr(got))
+
+
+def test_boxminus_inverts_the_right_perturbation(rng):
+    """`(b ⊕ δ) ⊖ b = δ` for poses, and the pose-vector pair agrees with the Pose form."""
+    n = 5
+    rot = so3.exp(jnp.asarray(rng.normal(size=(n, 3))))
+    b = se3.Pose(rot, jnp.asarray(rng.normal(size=(n, 3))))
+    delta = jnp.asarray(0.4 * rng.normal(size=(n, 6)))
+    a = se3.Pose(b.rotation @ so3.exp(delta[:, 3:]), b.translation + delta[:, :3])
+    np.testing.assert_allclose(se3.boxminus(a, b), delta, rtol=0, atol=1e-12)
+    # Pose vectors [t, Log R]: ⊕ then ⊖ round-trips, and ⊖ equals the Pose form.
+    zb = jnp.concatenate([b.translation, so3.log(b.rotation)], axis=-1)
+    za = se3.vector_boxplus(zb, delta)
+    np.testing.assert_allclose(se3.vector_boxminus(za, zb), delta, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(za[:, 3:], so3.log(a.rotation), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(se3.vector_boxminus(za, zb), se3.boxminus(a, b), atol=1e-12)
+    with pytest.raises(ValueError, match="z"):
+        se3.vector_boxplus(jnp.zeros(5), jnp.zeros(6))

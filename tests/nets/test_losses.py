@@ -51,7 +51,7 @@ def test_pose_loss_gradient_at_zero_error():
     np.testing.assert_array_equal(np.asarray(g_zero), 0.0)
     assert _finite(g_half)
     np.testing.assert_allclose(np.asarray(g_half[0]), [0, 0, 0, 2.0, 0, 0], atol=1e-7)
-    et, er = losses.pose_errors(half, target)
+    et, er = losses.vector_errors(half, target)
     np.testing.assert_allclose([float(et[0]), float(er[0])], [0.0, 0.5], atol=1e-7)
     with pytest.raises(ValueError, match="pred and target"):
         losses.pose_loss(jnp.zeros((2, 6)), jnp.zeros((2, 3)), 2.0)

@@ -46,7 +46,7 @@ def tiny_loss(model, state, batch, *, key):
     pred, state = jax.vmap(model, axis_name="batch", in_axes=(0, None), out_axes=(0, None))(
         batch.visible, state, key=keys
     )
-    et, er = losses.pose_errors(pred, batch.pose)
+    et, er = losses.vector_errors(pred, batch.pose)
     loss = losses.pose_loss(pred, batch.pose, 2.0)
     return loss, (state, {"pose_t": jnp.mean(et), "pose_r": jnp.mean(er)})
 
