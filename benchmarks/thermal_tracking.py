@@ -9,7 +9,7 @@ Data: `tno_vis_lwir` of the shared data folder (TNO Image Fusion Dataset, FEL
 "Nato_camp_sequence": 32 registered visible + LWIR frames, 360x270 uint8, night, a slow pan),
 read with `msjax.data.tno.read_pairs`.
 
-The images go through the path of the front-end (`msjax.vision.multispectral._Pair._image` and
+The images go through the path of the front-end (`msjax.vision.frontend._Pair._image` and
 `_stereo`, `Frontend` defaults): a thermal image (or any non-uint8 one) is destriped
 (`thermal.destripe`; the front-end does so for every thermal image, uint8 included, with its
 default `destripe=True`) and normalised (`thermal.normalize(method="agc")`); a visible uint8

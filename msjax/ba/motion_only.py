@@ -40,14 +40,11 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from msjax.ba import covariance as cov_lib
 from msjax.ba import robust as robust_lib
+from msjax.ba.motion_problem import Problem, irls_warm_start, robust_residuals, whitened
 from msjax.errors import InputError
 from msjax.geometry import se3, so3
 from msjax.geometry.camera import PinholeCamera
 
-_MIN_DEPTH = 1e-6
-"""Points at or behind this depth (metres) in the camera are left out of the residuals."""
-_PRIOR = 1e-6
-"""Weight of the Tikhonov residual `_PRIOR · δ` (whitened units; see the module note)."""
 MIN_POINTS = 3
 """Fewest valid correspondences `solve` accepts (6 unknowns, 2 or 3 residuals per point)."""
 ROTATION_TOL = 1e-6
@@ -94,111 +91,6 @@ class BAResult(NamedTuple):
     status: BAStatus
     num_inliers: Int[Array, ""]
 
-
-class _Problem(NamedTuple):
-    """Traced inputs of the residual function (a pytree, so it is `args` of the solver)."""
-
-    pose0: se3.Pose
-    points_w: Array  # (n, 3)
-    observations: Array  # (n, 3) [u_L, u_R, v]; mono problems have u_R masked
-    valid: Array  # (n, 3) bool, per residual component
-    camera: tuple[Array, Array, Array, Array]
-    baseline: Array
-    scale: Array
-    kernel: Array  # int, robust.NAMES index
-    depth_sigma: Array  # (n,) relative depth std along each point's ray (0: exact point)
-
-
-def _whitened(pose: se3.Pose, p: _Problem) -> tuple[Array, Array]:
-    """Whitened residuals `e` (n, 3), zero where invalid, and the per-component validity.
-
-    With `depth_sigma` s_i > 0 the point is `X_i (1 + ε)`, ε ~ N(0, s_i²) (its depth along the
-    ray from the origin of the points' frame is uncertain), so the residual `r` has covariance
-    `σ² I + s_i² g gᵀ`, `g = ∂π(T X_i (1 + ε))/∂ε`, and is whitened by its inverse square root
-    in closed form (rank-one): `e = (r - k (a·r) a) / σ`, `a = s_i g / σ`, `q = |a|²`,
-    `k = 1 / (sqrt(1 + q) (1 + sqrt(1 + q)))`. At s_i = 0 this is `r / σ` exactly.
-    """
-    fx, fy, cx, cy = p.camera
-    xc = se3.transform_points(pose, p.points_w)
-    z = xc[:, 2]
-    front = z > _MIN_DEPTH
-    zs = jnp.where(front, z, 1.0)  # double-where: invalid points never divide by ~0
-    u = fx * xc[:, 0] / zs + cx
-    v = fy * xc[:, 1] / zs + cy
-    pred = jnp.stack([u, u - fx * p.baseline / zs, v], axis=-1)
-    valid = p.valid & front[:, None]
-    r = jnp.where(valid, pred - p.observations, 0.0)
-    # g: the pixel motion of a depth scaling of the point, w = R X the direction it moves in.
-    w = xc - pose.translation[None, :]
-    du = fx * (w[:, 0] * zs - xc[:, 0] * w[:, 2]) / (zs * zs)
-    dv = fy * (w[:, 1] * zs - xc[:, 1] * w[:, 2]) / (zs * zs)
-    g = jnp.stack([du, du + fx * p.baseline * w[:, 2] / (zs * zs), dv], axis=-1)
-    a = jnp.where(valid, (p.depth_sigma / p.scale)[:, None] * g, 0.0)
-    root = jnp.sqrt(1.0 + jnp.sum(a * a, axis=-1))
-    k = 1.0 / (root * (1.0 + root))
-    r = r - (k * jnp.sum(a * r, axis=-1))[:, None] * a
-    e = jnp.where(valid, r / p.scale, 0.0)
-    return e, valid
-
-
-def _robust_residuals(delta: Array, p: _Problem) -> Array:
-    """Square-rooted robust residuals at `pose0 · Exp(delta)`, flattened, plus the prior."""
-    e, _ = _whitened(se3.compose(p.pose0, se3.exp(delta)), p)
-    _, root = robust_lib.select(p.kernel, jnp.sum(e * e, axis=-1))
-    return jnp.concatenate([(root[:, None] * e).reshape(-1), _PRIOR * delta])
-
-
-def _irls_warm_start(p: _Problem, steps: Array, tol: Array) -> se3.Pose:
-    """Up to `steps` damped IRLS Gauss-Newton steps from `p.pose0` (no gradients flow here).
-
-    Each step freezes the kernel weights `w_i = rho'(s_i)` and solves
-    `(JᵀWJ + μ diag(JᵀWJ)) δ = -JᵀWe` by Cholesky, `T <- T · Exp(δ)`, keeping the step only if
-    the robust cost drops (μ shrinks tenfold, else grows tenfold), as `geometry.pnp`'s
-    `refine_gauss_newton` does for plain least squares; it stops once an accepted step is below
-    `tol` (max-norm). IRLS converges quickly (its fixed point is the robust optimum), where LM
-    on square-rooted residuals converges only linearly: their Jacobian is a poor model of
-    Huber's linear branch and of Cauchy's tail.
-    """
-    dtype = p.points_w.dtype
-    eye6 = jnp.eye(6, dtype=dtype)
-
-    def cost_of(e):
-        # Invalid components are 0, so a fully invalid point has s = 0 and rho(0) = 0.
-        kernel, _ = robust_lib.select(p.kernel, jnp.sum(e * e, axis=-1))
-        return jnp.sum(kernel.rho), kernel.weight
-
-    def step(carry):
-        pose, mu, k, _ = carry
-        e, jac = jax.linearize(
-            lambda eps: _whitened(se3.compose(pose, se3.exp(eps)), p)[0], jnp.zeros(6, dtype)
-        )
-        cost, w = cost_of(e)
-        j = jax.vmap(jac, out_axes=-1)(eye6).reshape(-1, 6)  # (3n, 6)
-        wr = jnp.broadcast_to(w[:, None], e.shape).reshape(-1)
-        h = (j * wr[:, None]).T @ j
-        g = j.T @ (wr * e.reshape(-1))
-        damped = h + mu * jnp.diag(jnp.diag(h)) + (1e-12 * jnp.trace(h) + _PRIOR**2) * eye6
-        chol = jax.scipy.linalg.cho_factor(damped, lower=True)
-        delta = -jax.scipy.linalg.cho_solve(chol, g)
-        delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
-        cand = se3.compose(pose, se3.exp(delta))
-        new_cost, _ = cost_of(_whitened(cand, p)[0])
-        # Accept a rise within rounding of the cost (16 ulp): near the optimum the decrease of
-        # a step is below it (~1e-14 of the cost for |δ| ~ 1e-10 on a weak axis), and IRLS,
-        # a majorise-minimise step for Huber and Cauchy, keeps converging there.
-        slack = 16.0 * jnp.finfo(dtype).eps * jnp.abs(cost)
-        accept = (new_cost <= cost + slack) & jnp.isfinite(new_cost)
-        pose = jax.tree.map(lambda c, o: jnp.where(accept, c, o), cand, pose)
-        mu = jnp.where(accept, jnp.maximum(mu * 0.1, 1e-12), jnp.minimum(mu * 10.0, 1e12))
-        # Converged: an accepted step below tol, or no descent left at the largest damping.
-        small = jnp.max(jnp.abs(delta)) < tol
-        return pose, mu, k + 1, (accept & small) | (mu >= 1e12)
-
-    def cond(carry):
-        return (carry[2] < steps) & ~carry[3]
-
-    init = (p.pose0, jnp.asarray(1e-4, dtype), jnp.zeros((), steps.dtype), jnp.asarray(False))
-    return jax.lax.while_loop(cond, step, init)[0]
 
 
 def _solve_optimistix(fn, y0, args, *, max_steps, rtol, atol):
@@ -302,7 +194,7 @@ def solve(
         depth_sigma: optional (n,) relative standard deviation `σ_Z / Z` of each point's
             depth along its ray from the origin of the points' frame (a triangulated point:
             `σ_d / d`, its disparity's noise over its disparity). Each residual is then whitened
-            by `σ² I + s² g gᵀ` (`_whitened`), so an uncertain depth loosens the residual only
+            by `σ² I + s² g gᵀ` (`whitened`), so an uncertain depth loosens the residual only
             along the image direction a depth error moves the point: far stereo points keep
             constraining the rotation without biasing the translation. None: exact points.
         backend: "optimistix" (default) or "jaxopt" (`jaxopt.LevenbergMarquardt`, Cholesky
@@ -438,17 +330,17 @@ def _solve(
     pw = jnp.where(m[:, None], pw, jnp.asarray([0.0, 0.0, 1.0], dtype))
     obs = jnp.where(valid, obs, 0.0)
     depth_sigma = jnp.where(m & jnp.isfinite(depth_sigma), jnp.maximum(depth_sigma, 0.0), 0.0)
-    problem = _Problem(pose0, pw, obs, valid, camera, baseline, sigma, kernel, depth_sigma)
+    problem = Problem(pose0, pw, obs, valid, camera, baseline, sigma, kernel, depth_sigma)
 
     # Warm start by IRLS (outside the differentiated path), then the exact robust problem
     # around it: the optimum does not depend on where the solver starts, so ImplicitAdjoint
     # gives the full derivative of the solution (and none w.r.t. pose0, correctly).
-    start = _irls_warm_start(jax.lax.stop_gradient(problem), warm_steps, 0.1 * atol)
+    start = irls_warm_start(jax.lax.stop_gradient(problem), warm_steps, 0.1 * atol)
     start = jax.lax.stop_gradient(start)
     problem = problem._replace(pose0=start)
     run = _solve_optimistix if backend == "optimistix" else _solve_jaxopt
     delta, result, steps = run(
-        _robust_residuals, jnp.zeros(6, dtype), problem, max_steps=max_steps, rtol=rtol, atol=atol
+        robust_residuals, jnp.zeros(6, dtype), problem, max_steps=max_steps, rtol=rtol, atol=atol
     )
     finite_delta = jnp.all(jnp.isfinite(delta))
     delta = jnp.where(finite_delta, delta, 0.0)
@@ -456,9 +348,9 @@ def _solve(
 
     # Covariance of the right perturbation at the optimum, T = T̂ · Exp(ε).
     def whitened_at(eps):
-        return _whitened(se3.compose(pose_hat, se3.exp(eps)), problem)[0].reshape(-1)
+        return whitened(se3.compose(pose_hat, se3.exp(eps)), problem)[0].reshape(-1)
 
-    e_hat, valid_hat = _whitened(pose_hat, problem)
+    e_hat, valid_hat = whitened(pose_hat, problem)
     s = jnp.sum(e_hat * e_hat, axis=-1)
     kern, _ = robust_lib.select(kernel, s)
     jac = jax.jacfwd(whitened_at)(jnp.zeros(6, dtype))

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from msjax.ba import motion_only as mo
+from msjax.ba import motion_problem as mp
 from msjax.geometry import se3, so3
 from msjax.geometry.camera import PinholeCamera
 
@@ -313,7 +314,7 @@ def test_bad_arguments_raise_input_error():
 
 
 def test_depth_sigma_whitening_is_the_inverse_square_root_of_the_residual_covariance():
-    """`_whitened` with depth_sigma: e = C^(-1/2) r, C = σ² I + s² g gᵀ, g the pixel motion of
+    """`whitened` with depth_sigma: e = C^(-1/2) r, C = σ² I + s² g gᵀ, g the pixel motion of
     a depth scaling of the point (by jax.jacfwd); s = 0 gives r / σ."""
     pw, uv, z = _scene()
     obs = np.stack([uv[:, 0], uv[:, 0] - 500.0 * BASELINE / z, uv[:, 1]], -1) + 0.7
@@ -322,12 +323,12 @@ def test_depth_sigma_whitening_is_the_inverse_square_root_of_the_residual_covari
     valid[::7, 1] = False  # some points without their right pixel
 
     def problem(ds):
-        return mo._Problem(TRUE, jnp.asarray(pw), jnp.asarray(obs), jnp.asarray(valid),
+        return mp.Problem(TRUE, jnp.asarray(pw), jnp.asarray(obs), jnp.asarray(valid),
                            tuple(jnp.asarray(c) for c in CAM), jnp.asarray(BASELINE),
                            jnp.asarray(sigma), jnp.asarray(0), jnp.asarray(ds))  # fmt: skip
 
-    e0, _ = mo._whitened(TRUE, problem(np.zeros(N)))
-    e, _ = mo._whitened(TRUE, problem(s))
+    e0, _ = mp.whitened(TRUE, problem(np.zeros(N)))
+    e, _ = mp.whitened(TRUE, problem(s))
 
     def pred(x):
         xc = se3.transform_points(TRUE, x[None])[0]

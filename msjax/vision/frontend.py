@@ -1,0 +1,350 @@
+"""The per-configuration stereo VO front-end: `Frontend`, its `CONFIGS`, `FrontendStatus` and
+`FrontendOutput`, and the rectified pairs it caches per frame.
+
+What each configuration outputs is described in the module note of `msjax.vision.multispectral`,
+which re-exports these names; "module note" below means that one.
+"""
+
+import enum
+from typing import Any, NamedTuple
+
+import cv2
+import numpy as np
+
+from msjax.data.sequence import Sequence
+from msjax.geometry import se3
+from msjax.vision import features as ft
+from msjax.vision import stereo, thermal, tracking
+from msjax.vision.cross_modal import link_fourway
+
+CONFIGS = ("visible", "thermal", "multispectral", "fourway")
+
+
+class FrontendStatus(enum.IntEnum):
+    """Outcome of one front-end frame pair; anything but OK comes with an all-False mask."""
+
+    OK = 0
+    NO_FEATURES = 1
+    NO_STEREO_MATCHES = 2
+    TRACKING_FAILED = 3
+    BLANK_IMAGE = 4
+    NO_CROSS_MODAL_MATCHES = 5
+
+
+class FrontendOutput(NamedTuple):
+    """3D-2D correspondences of one frame pair (k, k+1), padded to capacity N.
+
+    Attributes:
+        points: (N, 3) float64, metres, in the rectified reference (left) camera at k.
+        pixels: (N, 2) float64, the same points in the rectified reference camera at k+1.
+        pixels_right: (N, 2) float64, in the rectified right camera at k+1 (stereo BA).
+        mask: (N,) bool: points and pixels valid.
+        mask_right: (N,) bool: pixels_right valid too (implies mask).
+        status: a `FrontendStatus` value (int).
+        counts: features, stereo_matches, triangulated, tracked, tracked_right, valid (and
+            cross_modal for "fourway").
+    """
+
+    points: np.ndarray
+    pixels: np.ndarray
+    pixels_right: np.ndarray
+    mask: np.ndarray
+    mask_right: np.ndarray
+    status: int
+    counts: dict[str, int]
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    return img
+
+
+class _Pair:
+    """One rectified stereo pair of the front-end and its per-frame cache."""
+
+    def __init__(self, sequence: Sequence, left: str, right: str, polarity: bool, options):
+        self.left_stream = sequence.cameras[left]
+        self.right_stream = sequence.cameras[right]
+        self.rect = stereo.Rectifier(self.left_stream, self.right_stream)
+        self.polarity = polarity
+        self.opt = options
+        self.cache: dict[int, dict] = {}
+
+    def _image(self, stream, k: int, side: int) -> tuple[np.ndarray, bool]:
+        img = _gray(stream.images[k])
+        if stream.modality == "thermal" or img.dtype != np.uint8:
+            if self.opt["destripe"]:
+                img = thermal.destripe(img)
+            img = thermal.normalize(img, method=self.opt["thermal_method"])
+        blank = thermal.is_blank(img)
+        rect = self.rect.rectify_left(img) if side == 0 else self.rect.rectify_right(img)
+        return rect, blank
+
+    def frame(self, k: int, *, features: bool) -> dict:
+        f = self.cache.get(k)
+        if f is None:
+            left, blank_l = self._image(self.left_stream, k, 0)
+            right, blank_r = self._image(self.right_stream, k, 1)
+            f = {"left": left, "right": right, "blank": blank_l or blank_r}
+            self.cache[k] = f
+            for old in [i for i in self.cache if i < k - 1 or i > k + 1]:
+                del self.cache[old]
+        if features and "matches" not in f:
+            self._stereo(f)
+        return f
+
+    def _stereo(self, f: dict) -> None:
+        o = self.opt
+        n = o["capacity"]
+        if f["blank"]:
+            empty = ft.Features(np.zeros((n, 2)), np.zeros((n, 128), np.float32), np.zeros(n, bool))
+            fl, fr = empty, None
+        else:
+            region_l = None if self.rect.identity else self.rect.valid_left
+            region_r = None if self.rect.identity else self.rect.valid_right
+            q_l, q_r = (o["thermal_quality"] if s.modality == "thermal" else o["quality"]
+                        for s in (self.left_stream, self.right_stream))  # fmt: skip
+            kw = dict(grid=o["grid"], min_distance=o["min_distance"],
+                      polarity_invariant=self.polarity)  # fmt: skip
+            fl = ft.extract(f["left"], capacity=n, quality=q_l, region=region_l, **kw)
+            fr = None
+            if not self.polarity and o["stereo_matcher"] == "descriptor":
+                # Twice the corners on the right: corners are detected independently in the
+                # two images, and a denser right set more often holds the left corner's partner
+                # (on the synthetic visible pairs 2x raises the correct matches by a quarter).
+                fr = ft.extract(f["right"], capacity=2 * n, quality=q_r, region=region_r, **kw)
+        fx, base = float(np.asarray(self.rect.camera.fx)), self.rect.baseline
+        if self.polarity:
+            # Cross-modal: correlate along the row instead of matching right corners (module
+            # note of `stereo`), over the disparities of the depth limits.
+            m, _ = stereo.match_ncc(
+                f["left"], f["right"], fl.points, fl.mask, window=o["ncc_window"],
+                min_disparity=fx * base / o["max_depth"], max_disparity=fx * base / o["min_depth"],
+                min_score=o["ncc_score"], absolute=True,
+            )  # fmt: skip
+        elif o["stereo_matcher"] == "ncc" and not f["blank"]:
+            # Row correlation of each left corner (no right corners): every textured corner
+            # gets a candidate, with a parabolic sub-pixel disparity.
+            m, _ = stereo.match_ncc(
+                f["left"], f["right"], fl.points, fl.mask, window=o["stereo_window"],
+                min_disparity=fx * base / o["max_depth"], max_disparity=fx * base / o["min_depth"],
+                min_score=o["ncc_score"],
+            )  # fmt: skip
+        elif fr is None:
+            m = stereo.StereoMatches(np.zeros((n, 2)), np.zeros((n, 2)), np.zeros(n, bool))
+        else:
+            m = stereo.match(fl, fr, band=o["band"], ratio=o["ratio"])
+            m = stereo.refine(f["left"], f["right"], m, band=o["band"])
+        pts, ok = stereo.triangulate(
+            m, self.rect.camera, self.rect.baseline, min_depth=o["min_depth"],
+            max_depth=o["max_depth"],
+        )  # fmt: skip
+        f.update(features=fl, matches=m, points=pts, points_mask=ok)
+
+
+class Frontend:
+    """Stereo VO front-end of one camera configuration over a sequence (module note).
+
+    Attributes:
+        config: one of `CONFIGS`.
+        camera: the rectified reference camera (`PinholeCamera` of floats).
+        baseline: metres, of the reference pair.
+        body_from_camera: `T_bc` of the rectified reference camera.
+        capacity: N.
+        num_frames: frames of the sequence; `process(k)` takes 0 <= k < num_frames - 1.
+    """
+
+    def __init__(
+        self,
+        sequence: Sequence,
+        config: str,
+        *,
+        capacity: int = 300,
+        grid: tuple[int, int] = (8, 6),
+        quality: float = 0.01,
+        thermal_quality: float = 0.02,
+        min_distance: float = 8.0,
+        band: float = 1.5,
+        ratio: float = 0.8,
+        window: int = 21,
+        levels: int = 3,
+        fb_threshold: float = 1.0,
+        min_depth: float = 0.1,
+        max_depth: float = 50.0,
+        thermal_method: str = "agc",
+        link_radius: float = 4.0,
+        ncc_window: int = 15,
+        ncc_score: float = 0.7,
+        destripe: bool = True,
+        stereo_matcher: str = "descriptor",
+        stereo_window: int = 7,
+        track_right: bool = True,
+    ):
+        """Build rectification maps and options.
+
+        Args:
+            sequence: with the stereo pairs the configuration needs ("visible", "thermal",
+                "multispectral"; "fourway" needs "visible" and "thermal").
+            config: one of `CONFIGS`.
+            capacity: N, corners per image and rows of the output.
+            grid, quality, min_distance: `features.detect` options.
+            thermal_quality: GFTT quality level for thermal images. Weak thermal corners sit
+                on sensor noise and fixed pattern, which track as static points and bias the
+                motion. Thermal EKF ATE (m, 4 s) on traj1/2/3-none-empty and
+                traj1-thermal-objects: 0.013 / 0.153 / 0.067 / 0.035 at 0.001 without
+                destriping, 0.011 / 0.009 / 0.015 / 0.027 at 0.02 with it.
+            band, ratio: `stereo.match` options.
+            window, levels, fb_threshold: `tracking.track` options.
+            min_depth, max_depth: `stereo.triangulate` limits, metres.
+            thermal_method: `thermal.normalize` method.
+            link_radius: `link_fourway`'s disparity search radius, pixels.
+            ncc_window, ncc_score: `stereo.match_ncc` window and least |NCC| of cross-modal
+                matches ("multispectral" pair and the "fourway" link).
+            destripe: remove column fixed-pattern noise from thermal images before
+                normalising them (`thermal.destripe`).
+            stereo_matcher: how a same-band pair is matched: "descriptor" (the thesis's:
+                corners detected in both images, 128-d descriptors matched in the epipolar
+                band, then refined by KLT) or "ncc" (each left corner correlated along its row
+                of the right image, `stereo.match_ncc` with `stereo_window` and `ncc_score`).
+                On the real KITTI clip the descriptor matcher pairs a third of the left
+                corners (corners detected independently in two real images rarely coincide)
+                and its KLT refinement underestimates small disparities by ~1 % (a 21- or
+                11-pixel window straddles depth edges); "ncc" pairs about half, within 0.3 %
+                of StereoSGBM's disparity (README, "Real images").
+            stereo_window: odd window width of the "ncc" stereo matcher, pixels.
+            track_right: also track the right image's points into frame k+1 for stereo BA
+                (`pixels_right`); False: `mask_right` is all False and BA uses the left
+                pixels at k+1 only (the depth then comes from frame k's stereo alone, whose
+                uncertainty `stereo_vo.estimate_motion(disparity_sigma=...)` can weigh).
+        """
+        if not isinstance(sequence, Sequence):
+            raise ValueError(
+                f"sequence must be a msjax.data.Sequence, got {type(sequence).__name__}"
+            )
+        if config not in CONFIGS:
+            raise ValueError(f"config must be one of {CONFIGS}, got {config!r}")
+        needs = {
+            "visible": ("visible",), "thermal": ("thermal",),
+            "multispectral": ("multispectral",), "fourway": ("visible", "thermal"),
+        }[config]  # fmt: skip
+        for pair in needs:
+            if pair not in sequence.stereo_pairs:
+                raise ValueError(
+                    f"config {config!r} needs stereo pair {pair!r}; sequence {sequence.name!r} "
+                    f"has {sorted(sequence.stereo_pairs)}"
+                )
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        if stereo_matcher not in ("descriptor", "ncc"):
+            raise ValueError(
+                f"stereo_matcher must be 'descriptor' or 'ncc', got {stereo_matcher!r}"
+            )
+        if thermal_method not in ("agc", "clahe"):
+            raise ValueError(f"thermal_method must be 'agc' or 'clahe', got {thermal_method!r}")
+        self.config = config
+        self.capacity = int(capacity)
+        self.sequence = sequence
+        self._opt: dict[str, Any] = dict(
+            capacity=self.capacity, grid=tuple(grid), quality=quality,
+            thermal_quality=thermal_quality, min_distance=min_distance,
+            band=band, ratio=ratio, window=window, levels=levels, fb_threshold=fb_threshold,
+            min_depth=min_depth, max_depth=max_depth, thermal_method=thermal_method,
+            ncc_window=int(ncc_window), ncc_score=float(ncc_score), destripe=bool(destripe),
+            stereo_matcher=stereo_matcher, stereo_window=int(stereo_window),
+            track_right=bool(track_right),
+        )  # fmt: skip
+        self._link: dict[str, Any] = dict(
+            link_radius=link_radius, window=int(ncc_window), min_score=ncc_score
+        )
+        main = "visible" if config == "fourway" else config
+        left, right = sequence.stereo_pairs[main]
+        self._main = _Pair(sequence, left, right, config == "multispectral", self._opt)
+        self._thermal: _Pair | None = None
+        self._cross: _Pair | None = None
+        if config == "fourway":
+            tl, tr = sequence.stereo_pairs["thermal"]
+            self._thermal = _Pair(sequence, tl, tr, False, self._opt)
+            self._cross = _Pair(sequence, left, tl, True, self._opt)
+            rv, rt, rc = self._main.rect, self._thermal.rect, self._cross.rect
+            # All three rectifications rotate the original cameras about their centres.
+            r_cv = rc.rect_from_left @ rv.rect_from_left.T
+            r_tc = rt.rect_from_left @ rc.rect_from_right.T
+            # rectified thermal-left from rectified visible-left, through the body frame.
+            bv, bt = rv.body_from_rectified_left, rt.body_from_rectified_left
+            r_bv, t_bv = np.asarray(bv.rotation), np.asarray(bv.translation)
+            r_bt, t_bt = np.asarray(bt.rotation), np.asarray(bt.translation)
+            t_from_v = se3.Pose(r_bt.T @ r_bv, r_bt.T @ (t_bv - t_bt))
+            self._rigs = ((r_cv, rc.camera, rc.baseline),
+                          (t_from_v, r_tc, rt.camera, rt.baseline))  # fmt: skip
+        self.camera = self._main.rect.camera
+        self.baseline = self._main.rect.baseline
+        self.body_from_camera = self._main.rect.body_from_rectified_left
+        self.num_frames = len(self._main.left_stream.images)
+
+    def _empty(self, status: FrontendStatus, counts: dict[str, int]) -> FrontendOutput:
+        n = self.capacity
+        z2, z3, f = np.zeros((n, 2)), np.zeros((n, 3)), np.zeros(n, bool)
+        return FrontendOutput(z3, z2, z2.copy(), f, f.copy(), int(status), counts)
+
+    def process(self, k: int) -> FrontendOutput:
+        """Correspondences of frame pair (k, k+1) (`FrontendOutput`; never raises on content).
+
+        Work on frame k+1 (normalised, rectified images) is kept and reused when the next call
+        is `process(k + 1)`.
+        """
+        k = int(k)
+        if not 0 <= k < self.num_frames - 1:
+            raise ValueError(f"k must be in [0, {self.num_frames - 2}], got {k}")
+        o = self._opt
+        f0 = self._main.frame(k, features=True)
+        f1 = self._main.frame(k + 1, features=False)
+        counts = {"features": f0["features"].num_valid, "stereo_matches": f0["matches"].num_valid,
+                  "triangulated": int(np.count_nonzero(f0["points_mask"]))}  # fmt: skip
+        if f0["blank"] or f1["blank"]:
+            return self._empty(FrontendStatus.BLANK_IMAGE, counts)
+        if counts["features"] == 0:
+            return self._empty(FrontendStatus.NO_FEATURES, counts)
+        if counts["triangulated"] == 0:
+            return self._empty(FrontendStatus.NO_STEREO_MATCHES, counts)
+        keep = f0["points_mask"].copy()
+        if self._thermal is not None and self._cross is not None:
+            t0 = self._thermal.frame(k, features=False)
+            t1 = self._thermal.frame(k + 1, features=False)
+            if t0["blank"] or t1["blank"]:
+                return self._empty(FrontendStatus.BLANK_IMAGE, counts)
+            c0 = self._cross.frame(k, features=False)
+            links = link_fourway(
+                f0["points"], keep, (c0["left"], c0["right"]), self._rigs[0],
+                (t0["left"], t0["right"]), self._rigs[1], **self._link,
+            )  # fmt: skip
+            keep &= links.mask
+            counts["cross_modal"] = int(np.count_nonzero(keep))
+            if counts["cross_modal"] == 0:
+                return self._empty(FrontendStatus.NO_CROSS_MODAL_MATCHES, counts)
+        m = f0["matches"]
+        pix, ok = tracking.track(
+            f0["left"], f1["left"], m.left, keep, window=o["window"],
+            levels=o["levels"], fb_threshold=o["fb_threshold"],
+        )  # fmt: skip
+        counts["tracked"] = int(np.count_nonzero(ok))
+        if counts["tracked"] == 0:
+            return self._empty(FrontendStatus.TRACKING_FAILED, counts)
+        if o["track_right"]:
+            pix_r, ok_r = tracking.track(
+                f0["right"], f1["right"], m.right, ok, window=o["window"],
+                levels=o["levels"], fb_threshold=o["fb_threshold"],
+            )  # fmt: skip
+            # The right track must stay on the epipolar line of the left track, in front.
+            ok_r &= np.abs(pix_r[:, 1] - pix[:, 1]) < o["band"]
+            ok_r &= pix[:, 0] - pix_r[:, 0] > 0.0
+        else:
+            pix_r, ok_r = np.zeros_like(pix), np.zeros_like(ok)
+        counts["tracked_right"] = int(np.count_nonzero(ok_r))
+        counts["valid"] = counts["tracked"]
+        pts = np.where(ok[:, None], f0["points"], 0.0)
+        return FrontendOutput(
+            pts, np.where(ok[:, None], pix, 0.0), np.where(ok_r[:, None], pix_r, 0.0),
+            ok, ok_r, int(FrontendStatus.OK), counts,
+        )  # fmt: skip
