@@ -112,7 +112,7 @@ def main():
     for s in range(0, count, BATCH):
         out = batched(keys[s : s + BATCH], pw[s : s + BATCH], px[s : s + BATCH])
         ms_pose.append(out[0])
-        ms_status.append(np.asarray(out[1]._value))
+        ms_status.append(np.asarray(out[1]))
         rs_pose.append(out[2])
         rs_inl.append(np.asarray(out[3]))
     ms_rot = np.concatenate([np.asarray(p.rotation) for p in ms_pose])

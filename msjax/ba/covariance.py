@@ -16,22 +16,23 @@ returned is `invalid_variance · I` (finite, very uncertain) with the status say
 
 from collections.abc import Callable
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Bool, Float
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from msjax.status import Code, Status
 
 INVALID_VARIANCE = 1e6
 """Variance (in the parameters' units²) on the diagonal of an invalid covariance."""
 
 
-class CovarianceStatus(eqx.Enumeration):
+class CovarianceStatus(Status):
     """Validity of a covariance; compare with `==`: `status == CovarianceStatus.ok`."""
 
-    ok = ""
-    not_symmetric = "The information matrix is not symmetric (or not finite)."
-    singular = "The information matrix has an eigenvalue <= eps * largest (or negative)."
+    ok = Code(0, "")
+    not_symmetric = Code(1, "The information matrix is not symmetric (or not finite).")
+    singular = Code(2, "The information matrix has an eigenvalue <= eps * largest (or negative).")
 
 
 def _default_eps(dtype) -> float:
@@ -43,7 +44,7 @@ def from_information(
     *,
     eps: float | None = None,
     invalid_variance: float = INVALID_VARIANCE,
-) -> tuple[Float[Array, "n n"], CovarianceStatus]:
+) -> tuple[Float[Array, "n n"], Int[Array, ""]]:
     """Covariance `A⁻¹` of an information matrix `A` by Cholesky, with the eigenvalue check.
 
     Args:
@@ -85,14 +86,10 @@ def from_information(
     cov = 0.5 * (cov + cov.T)
     good = good & jnp.all(jnp.isfinite(cov))
     cov = jnp.where(good, cov, invalid_variance * eye)
-    status = CovarianceStatus.where(
+    status = jnp.where(
         symmetric,
-        CovarianceStatus.where(
-            good,
-            CovarianceStatus.ok,  # type: ignore[arg-type]
-            CovarianceStatus.singular,  # type: ignore[arg-type]
-        ),
-        CovarianceStatus.not_symmetric,  # type: ignore[arg-type]
+        jnp.where(good, CovarianceStatus.ok, CovarianceStatus.singular),
+        CovarianceStatus.not_symmetric,
     )
     return cov, status
 
@@ -106,7 +103,7 @@ def gauss_newton(
     scale_by_residuals: bool = False,
     eps: float | None = None,
     invalid_variance: float = INVALID_VARIANCE,
-) -> tuple[Float[Array, "n n"], CovarianceStatus]:
+) -> tuple[Float[Array, "n n"], Int[Array, ""]]:
     """Gauss-Newton covariance `s² (JᵀWJ)⁻¹` of a least-squares estimate.
 
     Args:
@@ -151,7 +148,7 @@ def from_hessian(
     *args,
     eps: float | None = None,
     invalid_variance: float = INVALID_VARIANCE,
-) -> tuple[Float[Array, "n n"], CovarianceStatus]:
+) -> tuple[Float[Array, "n n"], Int[Array, ""]]:
     """Covariance from the full Hessian of a cost `½ Σ rho(e²)` at its minimum `x`.
 
     Args:

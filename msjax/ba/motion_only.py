@@ -32,7 +32,6 @@ import math
 import warnings
 from typing import NamedTuple
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
@@ -44,6 +43,7 @@ from msjax.ba.motion_problem import Problem, irls_warm_start, robust_residuals, 
 from msjax.errors import InputError
 from msjax.geometry import se3, so3
 from msjax.geometry.camera import PinholeCamera
+from msjax.status import Code, Status
 
 MIN_POINTS = 3
 """Fewest valid correspondences `solve` accepts (6 unknowns, 2 or 3 residuals per point)."""
@@ -52,18 +52,25 @@ ROTATION_TOL = 1e-6
 drift after thousands of compositions is ~1e-12, a float32 rotation's ~1e-7."""
 
 
-class BAStatus(eqx.Enumeration):
+class BAStatus(Status):
     """Outcome of `solve`; compare with `==`: `result.status == BAStatus.ok`."""
 
-    ok = ""
-    not_converged = "Levenberg-Marquardt reached max_steps before converging."
-    singular_covariance = "The Gauss-Newton information J^T W J is singular or ill-conditioned."
-    too_few_points = "Fewer than 3 valid correspondences (mask, finite, in front of the camera)."
-    too_few_inliers = "Too few correspondences fit the solution (fewer than 3 or min_inlier_ratio)."
-    nonfinite = "The solver returned a non-finite pose."
-    invalid_input = (
+    ok = Code(0, "")
+    not_converged = Code(1, "Levenberg-Marquardt reached max_steps before converging.")
+    singular_covariance = Code(
+        2, "The Gauss-Newton information J^T W J is singular or ill-conditioned."
+    )
+    too_few_points = Code(
+        3, "Fewer than 3 valid correspondences (mask, finite, in front of the camera)."
+    )
+    too_few_inliers = Code(
+        4, "Too few correspondences fit the solution (fewer than 3 or min_inlier_ratio)."
+    )
+    nonfinite = Code(5, "The solver returned a non-finite pose.")
+    invalid_input = Code(
+        6,
         "pose0's rotation is not a finite rotation (|R^T R - I| > 1e-6 or det R <= 0), or scale "
-        "is not a finite positive number."
+        "is not a finite positive number.",
     )
 
 
@@ -79,7 +86,7 @@ class BAResult(NamedTuple):
         cost: final robust cost `Σ rho(s_i)` in whitened units (pixels² / scale²).
         num_steps: solver steps taken.
         result: the `optimistix.RESULTS` of the solve.
-        status: `BAStatus`.
+        status: int `BAStatus` code.
         num_inliers: valid points whose residual norm is below `inlier_threshold · scale`.
     """
 
@@ -88,7 +95,7 @@ class BAResult(NamedTuple):
     cost: Float[Array, ""]
     num_steps: Int[Array, ""]
     result: optx.RESULTS
-    status: BAStatus
+    status: Int[Array, ""]
     num_inliers: Int[Array, ""]
 
 
@@ -277,7 +284,7 @@ def solve(
         backend=backend,
     )
     if throw:
-        pose = eqx.error_if(res.pose, res.status != BAStatus.ok, "motion-only BA failed (status)")
+        pose = BAStatus.check(res.pose, res.status, "motion-only BA failed")
         res = res._replace(pose=pose)
     return res
 
@@ -370,28 +377,14 @@ def _solve(
     cost = jnp.sum(jnp.where(point_ok, kern.rho, 0.0))
     need = jnp.maximum(MIN_POINTS, min_inlier_ratio * n_valid)
 
-    status = BAStatus.where(
-        cov_status == cov_lib.CovarianceStatus.ok,
-        BAStatus.ok,  # type: ignore[arg-type]
-        BAStatus.singular_covariance,  # type: ignore[arg-type]
+    status = jnp.where(
+        cov_status == cov_lib.CovarianceStatus.ok, BAStatus.ok, BAStatus.singular_covariance
     )
-    status = BAStatus.where(
-        result == optx.RESULTS.successful,
-        status,
-        BAStatus.not_converged,  # type: ignore[arg-type]
-    )
-    status = BAStatus.where(
-        num_inliers >= need,
-        status,
-        BAStatus.too_few_inliers,  # type: ignore[arg-type]
-    )
-    status = BAStatus.where(finite_delta, status, BAStatus.nonfinite)  # type: ignore[arg-type]
-    status = BAStatus.where(
-        n_valid >= MIN_POINTS,
-        status,
-        BAStatus.too_few_points,  # type: ignore[arg-type]
-    )
-    status = BAStatus.where(input_ok, status, BAStatus.invalid_input)  # type: ignore[arg-type]
+    status = jnp.where(result == optx.RESULTS.successful, status, BAStatus.not_converged)
+    status = jnp.where(num_inliers >= need, status, BAStatus.too_few_inliers)
+    status = jnp.where(finite_delta, status, BAStatus.nonfinite)
+    status = jnp.where(n_valid >= MIN_POINTS, status, BAStatus.too_few_points)
+    status = jnp.where(input_ok, status, BAStatus.invalid_input)
     failed = (
         (status == BAStatus.too_few_points)
         | (status == BAStatus.too_few_inliers)

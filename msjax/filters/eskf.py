@@ -72,24 +72,30 @@ from msjax.filters.inputs import (
     scatter,
 )
 from msjax.filters.state import ERROR_DIM, NominalState
+from msjax.status import Code, Flags
 
 # The error state and its algebra live in `error_state`, the inputs in `inputs`; both are part
 # of this module's API.
 __all__ = [
     "AB", "CP", "CTH", "DIM", "G", "GATED", "IMU_SKIPPED", "P", "TH", "UNUSABLE", "V", "WB",
-    "FilterState", "Model", "NoiseParams", "RunInputs", "RunOutputs", "UpdateInfo",
+    "FilterState", "FilterStatus", "Model", "NoiseParams", "RunInputs", "RunOutputs", "UpdateInfo",
     "analytic_reset_jacobian", "analytic_transition_jacobian", "check_timestamps", "clone",
     "initial_state", "inject", "make_inputs", "measurement_jacobian", "predict",
     "process_noise", "reset", "reset_jacobian", "run", "run_jit", "scatter",
     "transition_jacobian", "update",
 ]  # fmt: skip
 
-IMU_SKIPPED = 1
-"""Status bit: the IMU sample or its `dt` was unusable, the prediction was skipped."""
-GATED = 2
-"""Status bit: the measurement's NIS exceeded the gate, the update was skipped."""
-UNUSABLE = 4
-"""Status bit: the measurement (or its covariance, or the update) was non-finite / not PD."""
+class FilterStatus(Flags):
+    """What happened in one `run` step (`RunOutputs.status`, the OR of these bits; 0: nothing)."""
+
+    imu_skipped = Code(1, "The IMU sample or its dt was unusable; the prediction was skipped.")
+    gated = Code(2, "The measurement's NIS exceeded the gate; the update was skipped.")
+    unusable = Code(4, "The measurement (or R, S or the update) was non-finite or not PD.")
+
+
+IMU_SKIPPED = FilterStatus.imu_skipped
+GATED = FilterStatus.gated
+UNUSABLE = FilterStatus.unusable
 
 
 class UpdateInfo(NamedTuple):
@@ -134,8 +140,10 @@ class RunOutputs(NamedTuple):
         log_det: (n,) `log det S` of step k's innovation (0 if none or unusable); (n, s)
             slotted. `0.5 (nis + log_det)` summed over the accepted updates is the innovation
             negative log-likelihood (`filters.tuning`).
-        status: (n,) int32 bit flags `IMU_SKIPPED | GATED | UNUSABLE` (slotted: the OR over
-            the step's slots; `nis` / `accepted` tell the slots apart).
+        status: (n,) int32 `FilterStatus` bit flags, `IMU_SKIPPED | GATED | UNUSABLE`
+            (slotted: the OR over the step's slots; `nis` / `accepted` tell the slots apart);
+            `FilterStatus.counts(status)` counts the steps per flag, `FilterStatus.check`
+            raises on the flags a caller does not accept.
         final: the `FilterState` after the last step.
     """
 

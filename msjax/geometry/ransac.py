@@ -13,7 +13,6 @@ measured inlier ratio. Under `vmap` the loop runs until every problem of the bat
 import functools
 from typing import NamedTuple
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
@@ -22,6 +21,7 @@ from msjax.geometry import se3
 from msjax.geometry._utils import as_float, check_last_dims
 from msjax.geometry.camera import PinholeCamera, bearings, normalize_pixels, project
 from msjax.geometry.pnp import dlt_pnp, p3p, refine_gauss_newton, with_implicit_gradient
+from msjax.status import Code, Status
 
 _MIN_DEPTH = 1e-9
 _REFINE_ROUNDS = 2
@@ -77,12 +77,12 @@ def achieved_confidence(
     return jnp.where(certain, jnp.where(n >= 1.0, 1.0, 0.0), conf)
 
 
-class RansacStatus(eqx.Enumeration):
+class RansacStatus(Status):
     """Outcome of `pnp_ransac`; compare with `==`: `result.status == RansacStatus.successful`."""
 
-    successful = ""
-    too_few_points = "Fewer valid correspondences than max(4, min_inliers)."
-    no_consensus = "No hypothesis (after refinement) reached min_inliers inliers."
+    successful = Code(0, "")
+    too_few_points = Code(1, "Fewer valid correspondences than max(4, min_inliers).")
+    no_consensus = Code(2, "No hypothesis (after refinement) reached min_inliers inliers.")
 
 
 class RansacResult(NamedTuple):
@@ -96,7 +96,7 @@ class RansacResult(NamedTuple):
         inlier_ratio: `num_inliers / (number of valid points)`.
         required_iterations: eq. 13 at `inlier_ratio` for 3-point samples and the confidence.
         confidence: the confidence achieved by the samples drawn at `inlier_ratio`.
-        status: `RansacStatus`.
+        status: int `RansacStatus` code.
         num_samples: minimal samples drawn (a multiple of the chunk size, at most
             `num_hypotheses` rounded up to one; 0 when too few points are valid).
     """
@@ -107,7 +107,7 @@ class RansacResult(NamedTuple):
     inlier_ratio: Float[Array, ""]
     required_iterations: Float[Array, ""]
     confidence: Float[Array, ""]
-    status: RansacStatus
+    status: Int[Array, ""]
     num_samples: Int[Array, ""]
 
 
@@ -304,17 +304,10 @@ def pnp_ransac(
     refined = with_implicit_gradient(refined, pw, px, camera, fitted)
 
     count = jnp.sum(inl)
-    # Enumeration members are typed as their message strings; they are items at runtime.
-    consensus = RansacStatus.where(
-        any_ok & (count >= need),
-        RansacStatus.successful,  # type: ignore[arg-type]
-        RansacStatus.no_consensus,  # type: ignore[arg-type]
+    consensus = jnp.where(
+        any_ok & (count >= need), RansacStatus.successful, RansacStatus.no_consensus
     )
-    status = RansacStatus.where(
-        n_valid < need,
-        RansacStatus.too_few_points,  # type: ignore[arg-type]
-        consensus,
-    )
+    status = jnp.where(n_valid < need, RansacStatus.too_few_points, consensus)
     success = status == RansacStatus.successful
     ident = se3.identity((), dtype)
     pose = jax.tree.map(lambda a, b: jnp.where(success, a, b), refined, ident)

@@ -342,7 +342,7 @@ def run(
             "initial_validation": initial_validation, "validation": res.validation,
             "status": res.status.name, "checkpoint": None if path is None else str(path),
         })  # fmt: skip
-        if res.status is not TrainStatus.successful:
+        if res.status != TrainStatus.successful:
             break
         prev = (res.model, res.state)
     assert res is not None

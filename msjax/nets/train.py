@@ -27,7 +27,6 @@ Checkpoints (`msjax.nets.checkpoint`) are written every `every` steps and at the
 `resume=True` refuses a checkpoint written with another key or batch size.
 """
 
-import enum
 import functools
 import itertools
 import os
@@ -44,16 +43,17 @@ from jaxtyping import Array, Float, PRNGKeyArray, PyTree
 
 from msjax.nets import checkpoint as ckpt
 from msjax.nets import data
+from msjax.status import Code, Status
 
 LossFn = Callable[..., tuple[Float[Array, ""], tuple[Any, dict[str, Float[Array, ""]]]]]
 EvaluateFn = Callable[[Any, Any, data.Pairs], dict[str, Float[Array, ""]]]
 
 
-class TrainStatus(enum.Enum):
+class TrainStatus(Status):
     """How `fit` ended."""
 
-    successful = "all steps taken"
-    nonfinite = "stopped: the loss or a gradient was not finite (the step was not applied)"
+    successful = Code(0, "all steps taken")
+    nonfinite = Code(1, "stopped: the loss or a gradient was not finite (the step was not applied)")
 
 
 class TrainResult(NamedTuple):
@@ -78,7 +78,7 @@ class TrainResult(NamedTuple):
     step: int
     history: dict[str, list[float]]
     validation: dict[str, float]
-    status: TrainStatus = TrainStatus.successful
+    status: Code = TrainStatus.successful
     message: str = ""
 
 
@@ -334,7 +334,7 @@ def fit(
             at = steps
     finally:
         bar.close()
-    if status is TrainStatus.nonfinite:
+    if status == TrainStatus.nonfinite:
         save(at)
         if throw:
             raise FloatingPointError(message)

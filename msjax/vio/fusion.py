@@ -171,7 +171,7 @@ def run_filter(
         "gated": gated.sum(axis=0).tolist(),
         "unusable": (has & ~acc & ~gated).sum(axis=0).tolist(),
         "skipped": (~has).sum(axis=0).tolist(),
-        "imu_steps_skipped": int(np.sum((status & eskf.IMU_SKIPPED) > 0)),
+        "imu_steps_skipped": eskf.FilterStatus.counts(status)["imu_skipped"],
     }
     return FilterResult(Trajectory(fr.times, pos, quat), counts, out)
 

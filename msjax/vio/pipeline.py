@@ -94,6 +94,7 @@ from msjax.vio.scoring import (
     _score,
     evaluate,
 )
+from msjax.vio.stereo_vo import VOStatus
 from msjax.vio.visual import (
     MIN_INLIERS,
     VisualMeasurements,
@@ -103,6 +104,7 @@ from msjax.vio.visual import (
     reference_camera,
     visual_measurements,
 )
+from msjax.vision.frontend import FrontendStatus
 
 # The frames, the INS/EKF and the scoring live in `frames`, `fusion` and `scoring`; their public
 # names are part of this module's API.
@@ -165,21 +167,12 @@ def _frames_per_second(pairs: int, slots: list[VisualMeasurements]) -> float | N
 def _vo_counts(slots: list[VisualMeasurements]) -> dict[str, Any]:
     out = []
     for vm in slots:
-        fe_names, vo_names = vm.status_names
-        fe = {
-            fe_names.get(int(v), str(int(v))): int(c)
-            for v, c in zip(*np.unique(vm.frontend_status, return_counts=True), strict=True)
-        }
-        vo = {
-            vo_names.get(int(v), str(int(v))): int(c)
-            for v, c in zip(*np.unique(vm.vo_status, return_counts=True), strict=True)
-        }
         out.append(
             {
                 "pairs": int(vm.ok.shape[0]),
                 "measured": int(vm.ok.sum()),
-                "frontend_status": fe,
-                "vo_status": vo,
+                "frontend_status": FrontendStatus.counts(vm.frontend_status),
+                "vo_status": VOStatus.counts(vm.vo_status),
                 "few_inliers": int(
                     np.sum((vm.vo_status == 0) & (vm.frontend_status == 0) & ~vm.ok)
                 ),

@@ -21,7 +21,6 @@ a `VOStatus`, never NaN.
 import functools
 from typing import NamedTuple
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
@@ -31,16 +30,22 @@ from msjax.ba.covariance import INVALID_VARIANCE
 from msjax.geometry import se3, so3
 from msjax.geometry.camera import PinholeCamera
 from msjax.geometry.ransac import RansacStatus, pnp_ransac
+from msjax.status import Code, Status
 
 
-class VOStatus(eqx.Enumeration):
-    """Outcome of `estimate_motion`; compare with `==`: `est.status == VOStatus.ok`."""
+class VOStatus(Status):
+    """Outcome of `estimate_motion`; compare with `==`: `est.status == VOStatus.ok`.
 
-    ok = ""
-    too_few_points = "Fewer valid correspondences than RANSAC needs."
-    ransac_failed = "P3P-RANSAC found no consensus (e.g. all matches are outliers)."
-    ba_failed = "Motion-only BA did not give a valid pose and covariance."
-    rejected_by_prior = "The motion exceeds the maximum speed or angular rate."
+    `inconsistent_with_gyro` is never set by `estimate_motion`: `msjax.vio.visual`'s gyro check
+    sets it on every pair of a configuration whose motions disagree with the IMU.
+    """
+
+    ok = Code(0, "")
+    too_few_points = Code(1, "Fewer valid correspondences than RANSAC needs.")
+    ransac_failed = Code(2, "P3P-RANSAC found no consensus (e.g. all matches are outliers).")
+    ba_failed = Code(3, "Motion-only BA did not give a valid pose and covariance.")
+    rejected_by_prior = Code(4, "The motion exceeds the maximum speed or angular rate.")
+    inconsistent_with_gyro = Code(5, "The configuration's rotations disagree with the gyro.")
 
 
 class MotionEstimate(NamedTuple):
@@ -51,13 +56,13 @@ class MotionEstimate(NamedTuple):
             (`x_k = R x_{k+1} + t`), rotation (3, 3), translation (3,) in metres.
         covariance: (6, 6) covariance of `δ = [rho, phi]` in `motion = motion_hat · Exp(δ)`.
         num_inliers: BA inliers (0 when RANSAC failed).
-        status: `VOStatus`.
+        status: int `VOStatus` code.
     """
 
     motion: se3.Pose
     covariance: Float[Array, "6 6"]
     num_inliers: Int[Array, ""]
-    status: VOStatus
+    status: Int[Array, ""]
 
 
 @functools.partial(jax.jit, static_argnames=("num_hypotheses", "robust"))
@@ -160,22 +165,10 @@ def estimate_motion(
         angle = jnp.sqrt(jnp.sum(so3.log(motion.rotation) ** 2) + 1e-300)
         ok_prior = ok_prior & (angle <= jnp.asarray(max_rate, dtype) * jnp.asarray(dt, dtype))
 
-    status = VOStatus.where(ok_prior, VOStatus.ok, VOStatus.rejected_by_prior)  # type: ignore[arg-type]
-    status = VOStatus.where(
-        ba.status == motion_only.BAStatus.ok,
-        status,
-        VOStatus.ba_failed,  # type: ignore[arg-type]
-    )
-    status = VOStatus.where(
-        rs.status == RansacStatus.no_consensus,
-        VOStatus.ransac_failed,  # type: ignore[arg-type]
-        status,
-    )
-    status = VOStatus.where(
-        rs.status == RansacStatus.too_few_points,
-        VOStatus.too_few_points,  # type: ignore[arg-type]
-        status,
-    )
+    status = jnp.where(ok_prior, VOStatus.ok, VOStatus.rejected_by_prior)
+    status = jnp.where(ba.status == motion_only.BAStatus.ok, status, VOStatus.ba_failed)
+    status = jnp.where(rs.status == RansacStatus.no_consensus, VOStatus.ransac_failed, status)
+    status = jnp.where(rs.status == RansacStatus.too_few_points, VOStatus.too_few_points, status)
     good = status == VOStatus.ok
     good = good & jnp.all(jnp.isfinite(cov)) & jnp.all(jnp.isfinite(motion.translation))
     ident = se3.identity((), dtype)

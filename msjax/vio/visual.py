@@ -38,6 +38,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from msjax.data.sequence import Sequence
 from msjax.geometry import se3, so3
+from msjax.vio.stereo_vo import VOStatus
 
 BATCH = 32
 """Frame pairs per back-end call (and per chunk of the other per-pair computations): the pairs
@@ -75,7 +76,7 @@ GYRO_NOISE_DENSITY = 2e-4
 """Gyroscope white noise (rad/√s) assumed by the check: above both IMUs msjax models (MTi-G-710
 1.75e-4, ADIS16448 1.70e-4); over a 50 ms frame interval it is 0.05 mrad, small beside the VO."""
 
-INCONSISTENT_WITH_GYRO = -2
+INCONSISTENT_WITH_GYRO = VOStatus.inconsistent_with_gyro
 """`VisualMeasurements.vo_status` of the pairs of a configuration failing the gyro check."""
 
 _BIG = 1e6  # covariance (m², rad²) of a pair without measurement, never used by the EKF
@@ -314,10 +315,10 @@ class VisualMeasurements(NamedTuple):
         z_cov: (N-1, 6, 6) their covariance.
         ok: (N-1,) bool, whether the pair gives a measurement (front-end and VO ok, finite,
             at least `min_inliers` BA inliers).
-        frontend_status: (N-1,) int `FrontendStatus` values (0 ok).
-        vo_status: (N-1,) int `VOStatus` values (0 ok; -1 where the back-end did not run).
+        frontend_status: (N-1,) int `vision.FrontendStatus` codes (0 ok).
+        vo_status: (N-1,) int `stereo_vo.VOStatus` codes (0 ok; a pair whose front-end failed
+            enters the back-end fully masked and comes out `too_few_points`).
         num_inliers: (N-1,) int.
-        status_names: (frontend names by value, VO names by value) for the counts.
         timing: seconds of the front-end and the back-end.
         gyro_consistency: `gyro_consistency` of the VO before the check (None: no IMU or too
             few measured pairs); above `GYRO_CONSISTENCY` no pair is measured.
@@ -329,7 +330,6 @@ class VisualMeasurements(NamedTuple):
     frontend_status: np.ndarray
     vo_status: np.ndarray
     num_inliers: np.ndarray
-    status_names: tuple[dict[int, str], dict[int, str]]
     timing: dict[str, float]
     gyro_consistency: float | None = None
 
@@ -341,24 +341,10 @@ def from_body_motions(
     z, z_cov = np.asarray(z, np.float64), np.asarray(z_cov, np.float64)
     m = z.shape[0]
     good = np.ones(m, bool) if ok is None else np.asarray(ok, bool)
-    status = np.where(good, 0, 1)
     return VisualMeasurements(
-        z, z_cov, good, status, status, np.zeros(m, int),
-        ({0: "ok", 1: "failed"}, {0: "ok", 1: "failed"}), {},
+        z, z_cov, good, np.zeros(m, int), np.where(good, VOStatus.ok, VOStatus.ba_failed),
+        np.zeros(m, int), {},
     )  # fmt: skip
-
-
-def _enum_names(enum) -> dict[int, str]:
-    """`{value: name}` of an `equinox.Enumeration` or an `enum.IntEnum` class."""
-    items = getattr(enum, "_name_to_item", None)  # equinox.Enumeration
-    if items is not None:
-        return {int(item._value): name for name, item in items.items()}
-    return {int(m.value): name.lower() for name, m in getattr(enum, "__members__", {}).items()}
-
-
-def _status_values(status) -> np.ndarray:
-    """Integer values of a (batched) `eqx.Enumeration` item or an int array."""
-    return np.asarray(getattr(status, "_value", status)).astype(int)
 
 
 _BACKENDS: dict[tuple, Callable] = {}
@@ -425,7 +411,7 @@ def _run_backend(
         )  # fmt: skip
         z, z_cov = _BODY_MEASUREMENTS(est.motion, est.covariance, body_from_camera)
         outs.append((np.asarray(z), np.asarray(z_cov), np.asarray(est.num_inliers),
-                     _status_values(est.status)))  # fmt: skip
+                     np.asarray(est.status).astype(int)))  # fmt: skip
     return tuple(np.concatenate([o[i] for o in outs])[:m] for i in range(4))
 
 
@@ -513,8 +499,6 @@ def visual_measurements(
     Returns:
         `VisualMeasurements` in the body frame.
     """
-    from msjax import vision
-    from msjax.vio import stereo_vo
 
     t0 = time.perf_counter()
     fe, outs = _frontend_outputs(seq, config, num_frames, dict(frontend_options or {}),
@@ -543,7 +527,6 @@ def visual_measurements(
     finite = np.all(np.isfinite(z), axis=1) & np.all(np.isfinite(z_cov), axis=(1, 2))
     ok = (fe_status == 0) & (vo_status == 0) & finite & (inliers >= min_inliers)
     consistency = None
-    vo_names = _enum_names(stereo_vo.VOStatus)
     if gyro_check is not None and seq.imu is not None:
         times = np.asarray(seq.cameras[reference_camera(seq, config)].timestamps)[:num_frames]
         rg = gyro_rotations(seq.imu.timestamps, seq.imu.gyro, times)
@@ -551,14 +534,12 @@ def visual_measurements(
                        rg, np.diff(times), gyro_noise_density=GYRO_NOISE_DENSITY)  # fmt: skip
         consistency = gyro_consistency(nis, ok)
         ok, vo_status = gyro_gate(ok, vo_status, consistency, gyro_check)
-        vo_names[INCONSISTENT_WITH_GYRO] = "inconsistent_with_gyro"
     z = np.where(ok[:, None], z, 0.0)
     z_cov = np.where(ok[:, None, None], z_cov, _BIG * np.eye(6))
     t2 = time.perf_counter()
-    fe_names = _enum_names(vision.FrontendStatus)
     return VisualMeasurements(
         z, z_cov, ok, fe_status, vo_status, inliers,
-        (fe_names, vo_names), {"frontend_s": t1 - t0, "backend_s": t2 - t1}, consistency,
+        {"frontend_s": t1 - t0, "backend_s": t2 - t1}, consistency,
     )  # fmt: skip
 
 

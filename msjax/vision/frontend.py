@@ -5,7 +5,6 @@ What each configuration outputs is described in the module note of `msjax.vision
 which re-exports these names; "module note" below means that one.
 """
 
-import enum
 from typing import Any, NamedTuple
 
 import cv2
@@ -13,6 +12,7 @@ import numpy as np
 
 from msjax.data.sequence import Sequence
 from msjax.geometry import se3
+from msjax.status import Code, Status
 from msjax.vision import features as ft
 from msjax.vision import stereo, thermal, tracking
 from msjax.vision.cross_modal import link_fourway
@@ -20,15 +20,15 @@ from msjax.vision.cross_modal import link_fourway
 CONFIGS = ("visible", "thermal", "multispectral", "fourway")
 
 
-class FrontendStatus(enum.IntEnum):
-    """Outcome of one front-end frame pair; anything but OK comes with an all-False mask."""
+class FrontendStatus(Status):
+    """Outcome of one front-end frame pair; anything but ok comes with an all-False mask."""
 
-    OK = 0
-    NO_FEATURES = 1
-    NO_STEREO_MATCHES = 2
-    TRACKING_FAILED = 3
-    BLANK_IMAGE = 4
-    NO_CROSS_MODAL_MATCHES = 5
+    ok = Code(0, "")
+    no_features = Code(1, "No corner was detected in the reference (left) image at k.")
+    no_stereo_matches = Code(2, "No stereo match was triangulated at k.")
+    tracking_failed = Code(3, "No triangulated point was tracked into frame k+1.")
+    blank_image = Code(4, "An image at k or k+1 is blank (saturated, dropped or uniform).")
+    no_cross_modal_matches = Code(5, "No point was linked across the visible and thermal pairs.")
 
 
 class FrontendOutput(NamedTuple):
@@ -40,7 +40,7 @@ class FrontendOutput(NamedTuple):
         pixels_right: (N, 2) float64, in the rectified right camera at k+1 (stereo BA).
         mask: (N,) bool: points and pixels valid.
         mask_right: (N,) bool: pixels_right valid too (implies mask).
-        status: a `FrontendStatus` value (int).
+        status: a `FrontendStatus` code (int).
         counts: features, stereo_matches, triangulated, tracked, tracked_right, valid (and
             cross_modal for "fourway").
     """
@@ -283,7 +283,7 @@ class Frontend:
         self.body_from_camera = self._main.rect.body_from_rectified_left
         self.num_frames = len(self._main.left_stream.images)
 
-    def _empty(self, status: FrontendStatus, counts: dict[str, int]) -> FrontendOutput:
+    def _empty(self, status: Code, counts: dict[str, int]) -> FrontendOutput:
         n = self.capacity
         z2, z3, f = np.zeros((n, 2)), np.zeros((n, 3)), np.zeros(n, bool)
         return FrontendOutput(z3, z2, z2.copy(), f, f.copy(), int(status), counts)
@@ -303,17 +303,17 @@ class Frontend:
         counts = {"features": f0["features"].num_valid, "stereo_matches": f0["matches"].num_valid,
                   "triangulated": int(np.count_nonzero(f0["points_mask"]))}  # fmt: skip
         if f0["blank"] or f1["blank"]:
-            return self._empty(FrontendStatus.BLANK_IMAGE, counts)
+            return self._empty(FrontendStatus.blank_image, counts)
         if counts["features"] == 0:
-            return self._empty(FrontendStatus.NO_FEATURES, counts)
+            return self._empty(FrontendStatus.no_features, counts)
         if counts["triangulated"] == 0:
-            return self._empty(FrontendStatus.NO_STEREO_MATCHES, counts)
+            return self._empty(FrontendStatus.no_stereo_matches, counts)
         keep = f0["points_mask"].copy()
         if self._thermal is not None and self._cross is not None:
             t0 = self._thermal.frame(k, features=False)
             t1 = self._thermal.frame(k + 1, features=False)
             if t0["blank"] or t1["blank"]:
-                return self._empty(FrontendStatus.BLANK_IMAGE, counts)
+                return self._empty(FrontendStatus.blank_image, counts)
             c0 = self._cross.frame(k, features=False)
             links = link_fourway(
                 f0["points"], keep, (c0["left"], c0["right"]), self._rigs[0],
@@ -322,7 +322,7 @@ class Frontend:
             keep &= links.mask
             counts["cross_modal"] = int(np.count_nonzero(keep))
             if counts["cross_modal"] == 0:
-                return self._empty(FrontendStatus.NO_CROSS_MODAL_MATCHES, counts)
+                return self._empty(FrontendStatus.no_cross_modal_matches, counts)
         m = f0["matches"]
         pix, ok = tracking.track(
             f0["left"], f1["left"], m.left, keep, window=o["window"],
@@ -330,7 +330,7 @@ class Frontend:
         )  # fmt: skip
         counts["tracked"] = int(np.count_nonzero(ok))
         if counts["tracked"] == 0:
-            return self._empty(FrontendStatus.TRACKING_FAILED, counts)
+            return self._empty(FrontendStatus.tracking_failed, counts)
         if o["track_right"]:
             pix_r, ok_r = tracking.track(
                 f0["right"], f1["right"], m.right, ok, window=o["window"],
@@ -346,5 +346,5 @@ class Frontend:
         pts = np.where(ok[:, None], f0["points"], 0.0)
         return FrontendOutput(
             pts, np.where(ok[:, None], pix, 0.0), np.where(ok_r[:, None], pix_r, 0.0),
-            ok, ok_r, int(FrontendStatus.OK), counts,
+            ok, ok_r, int(FrontendStatus.ok), counts,
         )  # fmt: skip

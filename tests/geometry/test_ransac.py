@@ -117,9 +117,9 @@ def test_achieved_confidence_inverts_eq13():
 
 
 def test_status_enumeration_messages():
-    assert RansacStatus[RansacStatus.successful] == ""
-    assert "min_inliers" in RansacStatus[RansacStatus.no_consensus]
-    assert "valid" in RansacStatus[RansacStatus.too_few_points]
+    assert RansacStatus.successful.message == ""
+    assert "min_inliers" in RansacStatus.no_consensus.message
+    assert "valid" in RansacStatus.too_few_points.message
 
 
 @pytest.mark.slow  # ~25 s: the acceptance study (many seeded problems)
@@ -195,8 +195,8 @@ def test_masks_too_few_points_degenerate_and_nan_inputs():
     px[52, 5:10] = np.inf
     res = _ransac(2, pw, px, mask)
     _assert_finite(res)
-    status = np.asarray(res.status._value)
-    too_few = np.asarray(RansacStatus.too_few_points._value)
+    status = np.asarray(res.status)
+    too_few = RansacStatus.too_few_points
     assert np.all(status[:6] == too_few)
     _assert_failure_unmistakable(res, np.arange(6))
     assert np.all(np.asarray(res.num_samples)[:6] == 0)  # nothing drawn for them

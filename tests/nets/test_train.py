@@ -112,7 +112,7 @@ def leaves_equal(a, b):
 
 def test_fit_lowers_loss_and_beats_zero_motion(sets):
     res = run(sets, 60)
-    assert res.status is train.TrainStatus.successful and res.step == 60
+    assert res.status == train.TrainStatus.successful and res.step == 60
     h = res.history
     assert h["step"] == [float(i) for i in range(60)]
     assert set(h) >= {"loss", "pose_t", "pose_r", "valid_step", "valid_pose_error_t"}
@@ -186,7 +186,7 @@ def test_nonfinite_loss_stops_with_status(sets):
     with pytest.raises(FloatingPointError, match=f"step {first} "):
         train.fit(model, state, tiny_loss, bad, steps=50, **kw)
     res = train.fit(model, state, tiny_loss, bad, steps=50, throw=False, **kw)
-    assert res.status is train.TrainStatus.nonfinite and res.step == first
+    assert res.status == train.TrainStatus.nonfinite and res.step == first
     assert f"step {first}" in res.message and len(res.history.get("loss", [])) == first
     # The failing step was not applied: the model equals `first` clean steps on the same data.
     ref = train.fit(model, state, tiny_loss, bad, steps=first, **kw)

@@ -69,7 +69,7 @@ def test_frontend_ncc_and_left_only_tracking_on_a_real_pair():
     desc = vision.Frontend(seq, "visible", **opts).process(10)
     left = vision.Frontend(seq, "visible", stereo_matcher="ncc", track_right=False, **opts)
     left_only = left.process(10)
-    assert ncc.status == desc.status == vision.FrontendStatus.OK
+    assert ncc.status == desc.status == vision.FrontendStatus.ok
     assert ncc.counts["stereo_matches"] > 1.4 * desc.counts["stereo_matches"]
     assert ncc.mask_right.sum() > 0.5 * ncc.mask.sum()
     np.testing.assert_array_equal(left_only.mask, ncc.mask)

@@ -42,7 +42,7 @@ def test_frontend_recovers_exact_geometry(plane, config):
     fe = Frontend(plane, config)
     for k in (0, 1):  # the second call reuses frame 1's work
         out = fe.process(k)
-        assert out.status == FrontendStatus.OK
+        assert out.status == FrontendStatus.ok
         n = fe.capacity
         assert out.points.shape == (n, 3) and out.pixels.shape == (n, 2)
         assert out.pixels_right.shape == (n, 2) and out.mask.shape == out.mask_right.shape == (n,)
@@ -83,10 +83,10 @@ def _constant(value):
 @pytest.mark.parametrize(
     ("config", "camera", "status"),
     [
-        ("visible", "visible_left", FrontendStatus.BLANK_IMAGE),
-        ("thermal", "thermal_right", FrontendStatus.BLANK_IMAGE),
-        ("fourway", "thermal_left", FrontendStatus.BLANK_IMAGE),
-        ("multispectral", "thermal_left", FrontendStatus.BLANK_IMAGE),
+        ("visible", "visible_left", FrontendStatus.blank_image),
+        ("thermal", "thermal_right", FrontendStatus.blank_image),
+        ("fourway", "thermal_left", FrontendStatus.blank_image),
+        ("multispectral", "thermal_left", FrontendStatus.blank_image),
     ],
 )
 def test_blacked_out_modality_gives_status(config, camera, status):
@@ -101,16 +101,16 @@ def test_zero_features_zero_disparity_and_saturation():
     # A linear ramp has texture (not blank) but no corner anywhere.
     ramp = np.tile(np.linspace(0, 255, 640).astype(np.uint8), (480, 1))
     seq = plane_sequence(frames=2, override=lambda n, k, img: ramp if "visible" in n else img)
-    assert Frontend(seq, "visible").process(0).status == FrontendStatus.NO_FEATURES
+    assert Frontend(seq, "visible").process(0).status == FrontendStatus.no_features
     # Right image == left image: zero disparity everywhere, no stereo match may survive.
     seq = plane_sequence(frames=2)
     same = replace_images(seq, "visible_right", lambda k: seq.cameras["visible_left"].images[k])
     out = Frontend(same, "visible").process(0)
-    assert out.status == FrontendStatus.NO_STEREO_MATCHES and not out.mask.any()
+    assert out.status == FrontendStatus.no_stereo_matches and not out.mask.any()
     # A saturated visible image (glare): blank.
     sat = plane_sequence(frames=2, override=lambda n, k, img: img * 0 + 255 if n == "visible_left"
                          else img)  # fmt: skip
-    assert Frontend(sat, "visible").process(0).status == FrontendStatus.BLANK_IMAGE
+    assert Frontend(sat, "visible").process(0).status == FrontendStatus.blank_image
 
 
 def test_frontend_rejects_bad_arguments(plane):
@@ -180,7 +180,7 @@ def test_frontend_on_euroc_at_rest(shared_data):
     moves, valid = [], []
     for k in range(0, 9, 4):
         out = fe.process(k)
-        assert out.status == FrontendStatus.OK
+        assert out.status == FrontendStatus.ok
         valid.append(out.counts["valid"])
         moves.append(np.linalg.norm(out.pixels[out.mask] - _left_pixels(fe, out), axis=1))
         assert np.median(out.points[out.mask, 2]) > 1.0  # the room is metres away
