@@ -14,6 +14,7 @@ import pytest
 from msjax import files
 from msjax.cli import montecarlo as montecarlo_command
 from msjax.errors import InputError
+from msjax.geometry import quaternion
 from msjax.studies import montecarlo
 
 # Short runs (brief: 10 s at 100 Hz IMU, 10 Hz VO) keep the 200-run study in one vmapped call.
@@ -154,6 +155,6 @@ def test_simulated_measurements_are_exact_without_noise():
     assert inputs.has_measurement.shape == (1, 100) and int(inputs.has_measurement.sum()) == 10
     # The first relative pose (t0 -> 0.1 s) against the trajectory itself: noise 1e-12.
     k = 9
-    r0 = montecarlo.quaternion.to_matrix(initial.nominal.quaternion[0])
+    r0 = quaternion.to_matrix(initial.nominal.quaternion[0])
     dp = r0.T @ (truth.positions[k] - initial.nominal.position[0])
     np.testing.assert_allclose(inputs.z[0, k, :3], dp, atol=1e-10)

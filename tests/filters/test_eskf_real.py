@@ -1,21 +1,15 @@
 """ESKF acceptance on real data (issue "INS and error-state EKF", DESIGN.md §5).
 
-The experiments live in `benchmarks/real_data.py` (which prints the full table); these tests run
-the same functions on the shared data and skip when it is absent. One `eskf.run` compile per
-model type and input length: EuRoC (AbsolutePose, 20 s) and KITTI (Position, whole drive).
+The experiments live in `msjax.studies.euroc_bias` and `msjax.studies.kitti_gps`
+(`benchmarks/real_data.py` runs them and prints the full table); these tests run the same
+functions on the shared data and skip when it is absent. One `eskf.run` compile per model type
+and input length: EuRoC (AbsolutePose, 20 s) and KITTI (Position, whole drive).
 """
-
-import importlib.util
-import pathlib
 
 import numpy as np
 import pytest
 
-_PATH = pathlib.Path(__file__).resolve().parents[2] / "benchmarks" / "real_data.py"
-_spec = importlib.util.spec_from_file_location("real_data", _PATH)
-assert _spec is not None and _spec.loader is not None
-rd = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(rd)
+from msjax.studies import euroc_bias, kitti_gps
 
 
 @pytest.fixture(scope="module")
@@ -23,9 +17,9 @@ def euroc_data():
     from tests.conftest import data_dir, missing_data
 
     root = data_dir()
-    if root is None or not (root / rd.EUROC).is_dir():
-        missing_data(rd.EUROC)
-    return rd.euroc_load(root / rd.EUROC)
+    if root is None or not (root / euroc_bias.EUROC).is_dir():
+        missing_data(euroc_bias.EUROC)
+    return euroc_bias.euroc_load(root / euroc_bias.EUROC)
 
 
 @pytest.fixture(scope="module")
@@ -33,9 +27,9 @@ def kitti_data():
     from tests.conftest import data_dir, missing_data
 
     root = data_dir()
-    if root is None or not (root / rd.KITTI).is_dir():
-        missing_data(rd.KITTI)
-    return rd.kitti_load(root / rd.KITTI)
+    if root is None or not (root / kitti_gps.KITTI).is_dir():
+        missing_data(kitti_gps.KITTI)
+    return kitti_gps.kitti_load(root / kitti_gps.KITTI)
 
 
 def test_euroc_gyro_bias_from_pose_updates(shared_data, euroc_data):
@@ -45,7 +39,7 @@ def test_euroc_gyro_bias_from_pose_updates(shared_data, euroc_data):
     filter starts from zero bias (|b_w| = 0.078 rad/s), so the bound is 40x tighter than the
     initial error: an ESKF whose bias coupling (F_x's δθ-δw_b block) or update is wrong fails.
     """
-    r = rd.euroc_bias_run(euroc_data, seconds=20.0, rate=2.0)
+    r = euroc_bias.euroc_bias_run(euroc_data, seconds=20.0, rate=2.0)
     assert r["finite"]
     assert r["updates"] == 40 and r["accepted"] == 40
     assert abs(r["seconds"] - 20.0) < 1e-6
@@ -62,7 +56,7 @@ def test_euroc_ins_drift_10s(shared_data, euroc_data):
     value: Euler at 200 Hz on a 36 m flight, the gt0 biases are themselves estimates) and
     > 30 m without biases (|b_w| 0.078 rad/s tilts gravity by ~0.4 rad within 10 s).
     """
-    r = rd.euroc_ins_drift(euroc_data, seconds=10.0)
+    r = euroc_bias.euroc_ins_drift(euroc_data, seconds=10.0)
     assert r["with_gt_biases"] < 3.0
     assert r["zero_biases"] > 30.0
     assert r["with_gt_biases"] < r["zero_biases"] / 10
@@ -78,10 +72,10 @@ def test_kitti_gps_eskf_beats_raw_gps(shared_data, kitti_data):
     0.878 m and that no fix was gated (the gated filter with a wrong noise model loses lock,
     which this catches).
     """
-    gps = rd.kitti_gps_scores(kitti_data)
+    gps = kitti_gps.kitti_gps_scores(kitti_data)
     assert abs(gps["vs_cam0"]["rmse"] - 0.878) < 1e-3
     assert abs(gps["vs_imu"]["rmse"] - 0.638) < 1e-3
-    r = rd.kitti_eskf(kitti_data)
+    r = kitti_gps.kitti_eskf(kitti_data)
     assert r["finite"]
     assert r["fixes"] == 469 and r["accepted"] == 469
     # About 4540 ground-truth poses over 0.05 s nearest-stamp association (10 Hz GT, 100 Hz
