@@ -92,7 +92,7 @@ class Trajectory(NamedTuple):
         if n > 1 and np.any(t[1:] <= t[:-1]):
             i = int(np.argmax(t[1:] <= t[:-1])) + 1
             kind = "duplicated" if t[i] == t[i - 1] else "decreasing"
-            raise fail(i, f"{kind} timestamp {t[i]!r} after {t[i - 1]!r}")
+            raise fail(i, f"{kind} timestamp {float(t[i])!r} after {float(t[i - 1])!r}")
         with np.errstate(over="ignore", invalid="ignore"):
             big = np.max(np.abs(q), axis=1, initial=0.0)
             norm = big * np.linalg.norm(q / np.where(big > 0, big, 1.0)[:, None], axis=1)
