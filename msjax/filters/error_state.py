@@ -83,7 +83,8 @@ class FilterState(NamedTuple):
     covariance: Float[Array, "24 24"]
 
 
-def _symmetrize(p: Array) -> Array:
+def symmetrize(p: Array) -> Array:
+    """`(P + Pᵀ) / 2`."""
     return 0.5 * (p + p.T)
 
 
@@ -154,7 +155,7 @@ def reset(covariance: Float[ArrayLike, "24 24"], dx: Float[ArrayLike, "24"]) -> 
     """
     p = jnp.asarray(covariance)
     g = reset_jacobian(jnp.asarray(dx, p.dtype))
-    return _symmetrize(g @ p @ g.T)
+    return symmetrize(g @ p @ g.T)
 
 
 def initial_state(
@@ -203,10 +204,10 @@ def clone(fs: FilterState) -> FilterState:
     """
     j = _clone_map(fs.covariance.dtype)
     return FilterState(fs.nominal, fs.nominal.position, fs.nominal.quaternion,
-                       _symmetrize(j @ fs.covariance @ j.T))
+                       symmetrize(j @ fs.covariance @ j.T))
 
 
-def _propagate(x: NominalState, gyro: Array, accel: Array, dt: Array) -> NominalState:
+def propagate(x: NominalState, gyro: Array, accel: Array, dt: Array) -> NominalState:
     """Euler nominal kinematics: `ins.step` (DESIGN.md §4), the INS's own step."""
     return ins.step(x, jnp.concatenate([gyro, accel])[None], dt)
 
@@ -225,10 +226,10 @@ def transition_jacobian(
         (18, 18) Jacobian of the Euler step in the error coordinates of `state.boxplus`.
     """
     gyro, accel, dt = jnp.asarray(gyro), jnp.asarray(accel), jnp.asarray(dt)
-    x1 = _propagate(nominal, gyro, accel, dt)
+    x1 = propagate(nominal, gyro, accel, dt)
 
     def f(dx):
-        return boxminus(_propagate(boxplus(nominal, dx), gyro, accel, dt), x1)
+        return boxminus(propagate(boxplus(nominal, dx), gyro, accel, dt), x1)
 
     return jax.jacfwd(f)(jnp.zeros((ERROR_DIM,), nominal.position.dtype))
 

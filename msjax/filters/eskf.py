@@ -53,16 +53,16 @@ from msjax.filters.error_state import (
     NoiseParams,
     P,
     V,
-    _propagate,
-    _symmetrize,
     analytic_reset_jacobian,
     analytic_transition_jacobian,
     clone,
     initial_state,
     inject,
     process_noise,
+    propagate,
     reset,
     reset_jacobian,
+    symmetrize,
     transition_jacobian,
 )
 from msjax.filters.inputs import (
@@ -209,7 +209,7 @@ def _predict(
     accel = jnp.where(ok, accel, 0.0)
     dt = jnp.where(ok, dt, 0.0)
     if later is None:
-        nominal = _propagate(fs.nominal, gyro, accel, dt)
+        nominal = propagate(fs.nominal, gyro, accel, dt)
     else:
         x = fs.nominal
         meas = jnp.concatenate(
@@ -219,7 +219,7 @@ def _predict(
     fx = jnp.eye(DIM, dtype=dtype).at[:ERROR_DIM, :ERROR_DIM].set(
         transition_jacobian(fs.nominal, gyro, accel, dt)
     )
-    cov = _symmetrize(fx @ fs.covariance @ fx.T + process_noise(params, dt, dtype))
+    cov = symmetrize(fx @ fs.covariance @ fx.T + process_noise(params, dt, dtype))
     new = FilterState(nominal, fs.clone_position, fs.clone_quaternion, cov)
     ok = ok & _all_finite(new)
     return _select(ok, new, fs), ok
@@ -274,14 +274,14 @@ def _update(fs: FilterState, model: Model, z, noise_cov, gate, enabled):
         )
     eye_m = jnp.eye(m, dtype=dtype)
     z_ok = jnp.all(jnp.isfinite(z))
-    r = _symmetrize(jnp.where(jnp.isfinite(r), r, 0.0))
+    r = symmetrize(jnp.where(jnp.isfinite(r), r, 0.0))
     r_chol = jnp.linalg.cholesky(r)
     r_ok = jnp.all(jnp.isfinite(noise_cov)) & jnp.all(jnp.isfinite(r_chol))
     z = jnp.where(z_ok, z, 0.0)
     r = jnp.where(r_ok, r, eye_m)
     p = fs.covariance
     y, h = measurement_jacobian(model, fs, z)
-    s = _symmetrize(h @ p @ h.T + r)
+    s = symmetrize(h @ p @ h.T + r)
     chol = jnp.linalg.cholesky(s)
     s_ok = jnp.all(jnp.isfinite(chol)) & jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(h))
     chol = jnp.where(s_ok, chol, eye_m)

@@ -3,21 +3,38 @@
 Imports geometry, ba, filters, vision and data (STYLE.md "Layout"); DESIGN.md §7.
 """
 
-from msjax.vio import params, pipeline, report, stereo_vo, visual
+from msjax.vio import (
+    body_motion,
+    configs,
+    gyro_check,
+    params,
+    pipeline,
+    report,
+    stereo_vo,
+    visual,
+    vo_runner,
+)
+from msjax.vio.configs import CameraConfig
 from msjax.vio.params import VioParams
 from msjax.vio.pipeline import CONFIGS, run_sequence
-from msjax.vio.stereo_vo import MotionEstimate, VOStatus, estimate_motion
+from msjax.vio.stereo_vo import MotionEstimate, VoOptions, VOStatus, estimate_motion
 
 __all__ = [
     "CONFIGS",
+    "CameraConfig",
     "MotionEstimate",
     "VOStatus",
+    "VoOptions",
+    "body_motion",
     "VioParams",
     "estimate_motion",
+    "gyro_check",
+    "configs",
     "params",
     "pipeline",
     "report",
     "run_sequence",
     "stereo_vo",
     "visual",
+    "vo_runner",
 ]

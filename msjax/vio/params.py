@@ -41,8 +41,9 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from msjax.filters import eskf, imu
+from msjax.vio import configs
 
-MODALITIES = ("visible", "thermal", "multispectral", "fourway")
+MODALITIES = configs.MODALITIES
 """The VO sources with their own noise scale (`union` uses the visible and thermal ones)."""
 
 GATE_PROBABILITY = 0.999

@@ -66,7 +66,9 @@ from msjax.data.sequence import Sequence, Trajectory
 from msjax.errors import InputError
 from msjax.filters.gate import chi2_ppf
 from msjax.geometry import quaternion, se3
+from msjax.vio import configs as camera_configs
 from msjax.vio import params as vio_params
+from msjax.vio.configs import CameraConfig
 from msjax.vio.frames import (
     TIME_TOLERANCE,
     Frames,
@@ -89,19 +91,18 @@ from msjax.vio.scoring import (
     ABSENT_NO_IMU,
     ABSENT_NO_START,
     UNSCORED,
-    _absent,
-    _failed,
-    _score,
+    absent_entry,
     evaluate,
+    failed_entry,
+    score,
 )
-from msjax.vio.stereo_vo import VOStatus
+from msjax.vio.stereo_vo import VoOptions, VOStatus
 from msjax.vio.visual import (
     MIN_INLIERS,
     VisualMeasurements,
     compose_trajectory,
     fill_constant_velocity,
     fuse_vo,
-    reference_camera,
     visual_measurements,
 )
 from msjax.vision.frontend import FrontendStatus
@@ -115,8 +116,9 @@ __all__ = [
     "run_sequence", "scale_measurements",
 ]  # fmt: skip
 
-CONFIGS = ("visible", "thermal", "multispectral", "fourway", "union")
-"""Camera configurations (DESIGN.md §7); "union" fuses the visible and thermal VO in the EKF."""
+CONFIGS = tuple(camera_configs.CONFIGS)
+"""Names of the camera configurations (`msjax.vio.configs`, DESIGN.md §7); "union" fuses the
+visible and thermal VO in the EKF."""
 METHODS = ("ins", "vo", "ekf")
 
 
@@ -132,10 +134,10 @@ FRONTEND_OPTIONS: dict[str, dict[str, Any]] = {
 """`vision.Frontend` options by `sequence.metadata["source"]` when `run_sequence` gets none
 (other sources: the Frontend's defaults, tuned on the synthetic world)."""
 
-VO_OPTIONS: dict[str, dict[str, Any]] = {
+VO_OPTIONS: dict[str, VoOptions] = {
     # RANSAC at 1.5 px (the OpenCV references' threshold); BA with each point's depth
     # uncertainty from a 0.5 px disparity noise (`stereo_vo.estimate_motion`).
-    "kitti": dict(threshold_px=1.5, disparity_sigma=0.5),
+    "kitti": VoOptions(threshold_px=1.5, disparity_sigma=0.5),
 }
 """`stereo_vo.estimate_motion` options by data source when `run_sequence` gets none."""
 
@@ -144,12 +146,9 @@ VO_OPTIONS: dict[str, dict[str, Any]] = {
 
 
 def available_configs(seq: Sequence) -> tuple[str, ...]:
-    """The configurations a sequence's cameras support (e.g. only "visible" for EuRoC)."""
-    pairs = set(seq.stereo_pairs)
-    out: list[str] = [c for c in ("visible", "thermal", "multispectral") if c in pairs]
-    if {"visible", "thermal"} <= pairs:
-        out += ["fourway", "union"]
-    return tuple(c for c in CONFIGS if c in out)
+    """The names of the configurations a sequence's cameras support (e.g. only "visible" for
+    EuRoC; `configs.available`)."""
+    return tuple(c.name for c in camera_configs.available(seq))
 
 
 # --------------------------------------------------------------------------- EKF
@@ -184,7 +183,7 @@ def _vo_counts(slots: list[VisualMeasurements]) -> dict[str, Any]:
 
 def run_sequence(
     seq: Sequence,
-    configs: Iterable[str] = CONFIGS,
+    configs: Iterable[str | CameraConfig] = CONFIGS,
     *,
     frames: int | None = None,
     seed: int = 0,
@@ -192,7 +191,7 @@ def run_sequence(
     model: str = "relative",
     params: VioParams | None = None,
     frontend_options: Mapping[str, Any] | None = None,
-    vo_options: Mapping[str, Any] | None = None,
+    vo_options: VoOptions | Mapping[str, Any] | None = None,
     min_inliers: int = MIN_INLIERS,
     measure: Callable[[str], VisualMeasurements] | None = None,
     workers: int | None = None,
@@ -202,7 +201,8 @@ def run_sequence(
     Args:
         seq: a sequence with cameras, and optionally IMU and ground truth (module note: what
             is absent gives `ABSENT_NO_IMU` / `ABSENT_NO_START` / `UNSCORED` entries).
-        configs: configuration names (`CONFIGS`).
+        configs: configurations (`msjax.vio.configs.CameraConfig`) or their names (`CONFIGS`);
+            the results are keyed by name.
         frames: the first N frames (None: all).
         seed: RANSAC seed (the sequence's own seed is part of `seq`).
         progress: tqdm bars over frames.
@@ -230,11 +230,9 @@ def run_sequence(
         and the others go on; when what it raised is an `InputError` (bad input, e.g. an image
         that cannot be decoded) its one-line message is also in `input_errors`.
     """
-    configs = tuple(configs)
-    for c in configs:
-        if c not in CONFIGS:
-            raise ValueError(f"unknown configuration {c!r}; valid: {', '.join(CONFIGS)}")
-    reference = reference_camera(seq, "visible" if "visible" in seq.stereo_pairs else configs[0])
+    chosen = tuple(camera_configs.get(c) for c in configs)
+    first = camera_configs.VISIBLE if "visible" in seq.stereo_pairs else chosen[0]
+    reference = first.reference_camera(seq)
     source = str(seq.metadata.get("source", ""))
     fe_options = FRONTEND_OPTIONS.get(source) if frontend_options is None else frontend_options
     be_options = VO_OPTIONS.get(source) if vo_options is None else vo_options
@@ -256,7 +254,7 @@ def run_sequence(
         groundtruth = (
             None if seq.groundtruth is None else interpolate_groundtruth(seq, times)[0]
         )  # fmt: skip
-        ins_entry = _absent(absent)
+        ins_entry = absent_entry(absent)
         start = se3.identity() if groundtruth is None else start_pose(groundtruth)
     n = len(times)
     if params is not None and not isinstance(params, VioParams):
@@ -285,13 +283,14 @@ def run_sequence(
     trajectories: dict[str, dict[str, Trajectory]] = {}
     timing: dict[str, dict[str, float | None]] = {}
     input_errors: dict[str, str] = {}
-    for config in configs:
+    for cfg in chosen:
+        config = cfg.name
         trajectories[config] = {} if ins_traj is None else {"ins": ins_traj}
         try:
             t0 = time.perf_counter()
-            if config not in available_configs(seq):
+            if not cfg.available(seq):
                 raise ValueError(f"sequence {seq.name!r} has no cameras for {config!r}")
-            names = ["visible", "thermal"] if config == "union" else [config]
+            names = [part.modality for part in cfg.slots]
             slots = [base(m) if params is None else scale_measurements(base(m), params, m)
                      for m in names]  # fmt: skip
             t1 = time.perf_counter()
@@ -310,11 +309,11 @@ def run_sequence(
             else:
                 assert absent is not None
                 trajectories[config].update(vo=vo_traj)
-                ekf_entry = _absent(absent)
+                ekf_entry = absent_entry(absent)
             t3 = time.perf_counter()
             results[config] = {
                 "ins": ins_entry,
-                "vo": {**_score(groundtruth, vo_traj), "counts": _vo_counts(slots)},
+                "vo": {**score(groundtruth, vo_traj), "counts": _vo_counts(slots)},
                 "ekf": ekf_entry,
             }
             timing[config] = {
@@ -327,7 +326,8 @@ def run_sequence(
             message = f"{type(e).__name__}: {e}"
             if isinstance(e, InputError):  # bad input (an undecodable image): the CLI's exit 2
                 input_errors[config] = " ".join(str(e).split())
-            results[config] = {"ins": ins_entry, "vo": _failed(message), "ekf": _failed(message)}
+            failed = failed_entry(message)
+            results[config] = {"ins": ins_entry, "vo": failed, "ekf": dict(failed)}
     return {
         "sequence": seq.name,
         "seed": int(seed),

@@ -76,16 +76,17 @@ def evaluate(reference: Trajectory, estimate: Trajectory) -> dict[str, Any]:
     }
 
 
-def _failed(message: str) -> dict[str, Any]:
+def failed_entry(message: str) -> dict[str, Any]:
+    """The entry of a method whose configuration raised (`"status": "failed: <message>"`)."""
     return {"ate": None, "rpe": None, "drift_percent": None, "status": f"failed: {message}"}
 
 
-def _absent(reason: str) -> dict[str, Any]:
+def absent_entry(reason: str) -> dict[str, Any]:
     """The entry of a method that cannot run on this sequence (`ABSENT_NO_IMU`, ...)."""
     return {"ate": None, "rpe": None, "drift_percent": None, "status": reason}
 
 
-def _score(reference: Trajectory | None, estimate: Trajectory) -> dict[str, Any]:
+def score(reference: Trajectory | None, estimate: Trajectory) -> dict[str, Any]:
     """`evaluate`, or without a reference the `UNSCORED` entry (metrics None)."""
     if reference is not None:
         return evaluate(reference, estimate)

@@ -18,15 +18,20 @@ motion whose translation exceeds `max_speed · dt` or whose rotation angle excee
 a `VOStatus`, never NaN.
 """
 
+import dataclasses
 import functools
-from typing import NamedTuple
+import math
+from collections.abc import Mapping
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
 from msjax.ba import motion_only
+from msjax.ba import robust as robust_lib
 from msjax.ba.covariance import INVALID_VARIANCE
+from msjax.errors import InputError
 from msjax.geometry import se3, so3
 from msjax.geometry.camera import PinholeCamera
 from msjax.geometry.ransac import RansacStatus, pnp_ransac
@@ -46,6 +51,69 @@ class VOStatus(Status):
     ba_failed = Code(3, "Motion-only BA did not give a valid pose and covariance.")
     rejected_by_prior = Code(4, "The motion exceeds the maximum speed or angular rate.")
     inconsistent_with_gyro = Code(5, "The configuration's rotations disagree with the gyro.")
+
+
+@dataclasses.dataclass(frozen=True)
+class VoOptions:
+    """The options of `estimate_motion` a run fixes, validated (hashable: the batched back-end
+    of `msjax.vio.visual` compiles once per value). Defaults are `estimate_motion`'s.
+
+    Attributes:
+        threshold_px: RANSAC inlier threshold, pixels (> 0).
+        num_hypotheses: RANSAC minimal samples (>= 1).
+        robust: BA kernel, "huber", "cauchy" or None.
+        scale: BA pixel scale (> 0).
+        max_speed, max_rate: motion priors (m/s, rad/s; > 0) or None.
+        dt: frame interval of the priors (s, > 0); None: `visual_measurements` takes the
+            frames' median interval.
+        disparity_sigma: stereo disparity noise (pixels, >= 0) or None (exact points).
+    """
+
+    threshold_px: float = 2.0
+    num_hypotheses: int = 128
+    robust: str | None = "huber"
+    scale: float = 1.0
+    max_speed: float | None = None
+    max_rate: float | None = None
+    dt: float | None = None
+    disparity_sigma: float | None = None
+
+    def __post_init__(self) -> None:
+        def positive(name: str, value: Any, *, optional: bool, zero: bool = False) -> None:
+            if value is None and optional:
+                return
+            ok = isinstance(value, int | float) and math.isfinite(value)
+            if not ok or value < 0 or (value == 0 and not zero):
+                bound = ">= 0" if zero else "> 0"
+                raise InputError(f"VoOptions.{name} must be a finite number {bound}, got {value!r}")
+
+        positive("threshold_px", self.threshold_px, optional=False)
+        positive("scale", self.scale, optional=False)
+        for name in ("max_speed", "max_rate", "dt"):
+            positive(name, getattr(self, name), optional=True)
+        positive("disparity_sigma", self.disparity_sigma, optional=True, zero=True)
+        if not isinstance(self.num_hypotheses, int) or self.num_hypotheses < 1:
+            raise InputError(f"VoOptions.num_hypotheses must be an int >= 1, got "
+                             f"{self.num_hypotheses!r}")  # fmt: skip
+        if self.robust not in robust_lib.KERNELS:
+            raise InputError(f"VoOptions.robust must be 'huber', 'cauchy' or None, got "
+                             f"{self.robust!r}")  # fmt: skip
+
+    @classmethod
+    def of(cls, options: "VoOptions | Mapping[str, Any] | None") -> "VoOptions":
+        """`options` itself, the defaults for None, or the options of a mapping of fields."""
+        if options is None:
+            return cls()
+        if isinstance(options, VoOptions):
+            return options
+        unknown = sorted(set(options) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise InputError(f"unknown VO option(s) {', '.join(unknown)}")
+        return cls(**options)
+
+    def replace(self, **changes: Any) -> "VoOptions":
+        """A copy with `changes` (validated)."""
+        return dataclasses.replace(self, **changes)
 
 
 class MotionEstimate(NamedTuple):

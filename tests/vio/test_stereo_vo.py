@@ -191,3 +191,22 @@ def test_bad_arguments():
         vo.estimate_motion(key, points[0], left[0], mask[0], CAM, max_speed=1.0)
     with pytest.raises(ValueError, match="baseline"):
         vo.estimate_motion(key, points[0], left[0], mask[0], CAM, pixels_right_k1=right[0])
+
+
+def test_vo_options_are_validated_and_hashable():
+    opts = vo.VoOptions.of({"threshold_px": 1.5, "disparity_sigma": 0.5})
+    assert opts == vo.VoOptions(threshold_px=1.5, disparity_sigma=0.5)
+    assert hash(opts) == hash(vo.VoOptions(threshold_px=1.5, disparity_sigma=0.5))
+    assert vo.VoOptions.of(None) == vo.VoOptions() and vo.VoOptions.of(opts) is opts
+    assert opts.replace(dt=0.1).dt == 0.1 and opts.dt is None
+    for bad, match in (
+        ({"threshold_px": 0.0}, "threshold_px must be a finite number > 0"),
+        ({"threshold_px": float("nan")}, "threshold_px"),
+        ({"max_speed": -1.0}, "max_speed"),
+        ({"disparity_sigma": -0.1}, "disparity_sigma must be a finite number >= 0"),
+        ({"num_hypotheses": 0}, "num_hypotheses must be an int >= 1"),
+        ({"robust": "tukey"}, "robust must be 'huber', 'cauchy' or None"),
+        ({"threshold": 2.0}, "unknown VO option"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            vo.VoOptions.of(bad)

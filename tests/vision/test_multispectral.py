@@ -202,15 +202,15 @@ def _left_pixels(fe: Frontend, out) -> np.ndarray:
 
 @pytest.mark.parametrize("config", ["visible", "fourway"])
 def test_threaded_frontend_equals_sequential(plane, config):
-    from msjax.vio import visual
+    from msjax.vio import vo_runner
 
     n = len(plane.cameras["visible_left"].timestamps)
-    _, seq_out = visual._frontend_outputs(plane, config, n, {}, 1, False)
-    _, par_out = visual._frontend_outputs(plane, config, n, {}, 2, False)
+    _, seq_out = vo_runner._frontend_outputs(plane, config, n, {}, 1, False)
+    _, par_out = vo_runner._frontend_outputs(plane, config, n, {}, 2, False)
     assert len(seq_out) == len(par_out) == n - 1
     for a, b in zip(seq_out, par_out, strict=True):
         assert a.status == b.status and a.counts == b.counts
         for f in ("points", "pixels", "pixels_right", "mask", "mask_right"):
             np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
     with pytest.raises(ValueError, match="workers"):
-        visual._frontend_outputs(plane, config, n, {}, 0, False)
+        vo_runner._frontend_outputs(plane, config, n, {}, 0, False)

@@ -1,0 +1,246 @@
+"""The VO of one configuration over a sequence: the front-end and the batched back-end.
+
+`visual_measurements` runs `msjax.vision.Frontend(seq, config).process(k)` for every frame pair
+(k, k+1) (a Python loop with a tqdm bar, on one thread per core), then
+`stereo_vo.estimate_motion` over the pairs in chunks of `BATCH` (`vmap`ped on accelerators, a
+sequential `lax.map` on CPU), and turns each camera motion into the body's `RelativePose`
+measurement (`msjax.vio.body_motion.body_measurement`). A pair whose front-end or VO status is
+not ok, whose result is not finite or which has fewer than `MIN_INLIERS` BA inliers is not
+measured; with an IMU, the gyro check (`msjax.vio.gyro_check`) may reject the whole
+configuration.
+
+Re-exported by `msjax.vio.visual`.
+"""
+
+import dataclasses
+import os
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from msjax.data.sequence import Sequence
+from msjax.geometry import se3
+from msjax.vio import configs
+from msjax.vio.body_motion import BATCH, VisualMeasurements, body_measurements
+from msjax.vio.gyro_check import (
+    GYRO_CONSISTENCY,
+    GYRO_NOISE_DENSITY,
+    gyro_consistency,
+    gyro_gate,
+    gyro_nis,
+    gyro_rotations,
+)
+from msjax.vio.stereo_vo import VoOptions
+
+__all__ = ["MIN_INLIERS", "visual_measurements"]
+
+MIN_INLIERS = 20
+"""A VO motion from fewer BA inliers is not used (counted as `few_inliers`): with ~10 inliers the
+synthetic thermal VO is several standard deviations off while its covariance looks confident."""
+
+_BIG = 1e6  # covariance (m², rad²) of a pair without measurement, never used by the EKF
+
+
+_BACKENDS: dict[VoOptions, Callable] = {}
+
+
+def _backend(options: VoOptions):
+    """The jitted `estimate_motion` over a batch for one set of static options (compiled once):
+    `jax.vmap` on accelerators, `jax.lax.map` on CPU."""
+    if options not in _BACKENDS:
+        from msjax.vio import stereo_vo
+
+        kwargs = dataclasses.asdict(options)
+
+        def one(key, points, pixels, mask, pixels_right, mask_right, camera, baseline):
+            return stereo_vo.estimate_motion(
+                key, points, pixels, mask, camera, pixels_right_k1=pixels_right,
+                mask_right=mask_right, baseline=baseline, **kwargs,
+            )  # fmt: skip
+
+        def batch(keys, points, pixels, mask, pixels_right, mask_right, camera, baseline):
+            if jax.default_backend() != "cpu":
+                return jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, None, None))(
+                    keys, points, pixels, mask, pixels_right, mask_right, camera, baseline
+                )
+            # On CPU a sequential map beats vmap both ways: vmapped while loops (RANSAC, IRLS,
+            # LM) run every problem until the slowest converges and take longer to trace and
+            # compile. On 32 stereo problems of 300 points: 82 vs 118 ms per batch, and
+            # 8.9 vs 14.2 s to trace and compile.
+            def single(x):
+                return one(x[0], x[1], x[2], x[3], x[4], x[5], camera, baseline)
+
+            return jax.lax.map(single, (keys, points, pixels, mask, pixels_right, mask_right))
+
+        _BACKENDS[options] = jax.jit(batch)
+    return _BACKENDS[options]
+
+
+def _run_backend(
+    options: VoOptions,
+    keys,
+    arrays: dict[str, np.ndarray],
+    camera,
+    baseline,
+    body_from_camera: se3.Pose,
+):
+    """`estimate_motion` and `body_measurement` over all pairs in chunks of `BATCH`.
+
+    The last chunk is padded with fully masked problems. Returns numpy `(z, z_cov,
+    num_inliers, status values)`.
+    """
+    fn = _backend(options)
+    m = keys.shape[0]
+    pad = (-m) % BATCH
+    if pad:
+        keys = jnp.concatenate([keys, jax.random.split(jax.random.key(0), pad)])
+        arrays = {k: np.concatenate([v, np.zeros((pad, *v.shape[1:]), v.dtype)])
+                  for k, v in arrays.items()}  # fmt: skip
+    outs = []
+    for i in range(0, m + pad, BATCH):
+        sl = slice(i, i + BATCH)
+        est = fn(
+            keys[sl], arrays["points"][sl], arrays["pixels"][sl], arrays["mask"][sl],
+            arrays["pixels_right"][sl], arrays["mask_right"][sl], camera, baseline,
+        )  # fmt: skip
+        z, z_cov = body_measurements(est.motion, est.covariance, body_from_camera)
+        outs.append((np.asarray(z), np.asarray(z_cov), np.asarray(est.num_inliers),
+                     np.asarray(est.status).astype(int)))  # fmt: skip
+    return tuple(np.concatenate([o[i] for o in outs])[:m] for i in range(4))
+
+
+def _frontend_outputs(
+    seq: Sequence, config: str, num_frames: int, options: dict, workers: int | None,
+    progress: bool,
+):
+    """`Frontend.process(k)` for k < num_frames - 1, on `workers` threads.
+
+    The pairs are split into one contiguous block per thread, each with its own `Frontend`
+    (whose cache of the previous frame then works within the block; each block recomputes one
+    frame). The work is OpenCV and large numpy operations, which release the GIL, so threads
+    scale: on the 2-core CI machine two threads run the visible front-end 2.1x and the
+    multispectral one 1.8x faster. `process(k)` depends only on frames k and k+1, so the
+    outputs equal those of one sequential loop, bit for bit (tested). Returns the first
+    block's `Frontend` and the outputs in pair order.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tqdm import tqdm
+
+    from msjax import vision
+
+    pairs = num_frames - 1
+    if workers is None:
+        workers = min(4, os.cpu_count() or 1)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    fe = vision.Frontend(seq, config, **options)
+    blocks = [b for b in np.array_split(np.arange(pairs), min(workers, max(pairs, 1))) if len(b)]
+    bar = tqdm(total=pairs, desc=f"{seq.name} {config}", unit="frame", disable=not progress,
+               leave=False)  # fmt: skip
+
+    def run(i: int, block: np.ndarray):
+        f = fe if i == 0 else vision.Frontend(seq, config, **options)
+        out = []
+        for k in block:
+            out.append(f.process(int(k)))
+            bar.update(1)
+        return out
+
+    try:
+        if len(blocks) <= 1:
+            outs = [run(0, b) for b in blocks]
+        else:
+            with ThreadPoolExecutor(len(blocks)) as pool:
+                outs = list(pool.map(run, range(len(blocks)), blocks))
+    finally:
+        bar.close()
+    return fe, [o for block in outs for o in block]
+
+
+def visual_measurements(
+    seq: Sequence,
+    config: "str | configs.CameraConfig",
+    num_frames: int,
+    *,
+    seed: int = 0,
+    progress: bool = True,
+    frontend_options: Mapping[str, Any] | None = None,
+    vo_options: "VoOptions | Mapping[str, Any] | None" = None,
+    min_inliers: int = MIN_INLIERS,
+    workers: int | None = None,
+    gyro_check: float | None = GYRO_CONSISTENCY,
+) -> VisualMeasurements:
+    """Front-end over the frame pairs (tqdm), then the VO back-end batched over the pairs.
+
+    The back-end runs on chunks of `BATCH` pairs (one compilation for any length); a pair with
+    a front-end status other than ok enters it fully masked (and comes out `too_few_points`).
+
+    Args:
+        seq: the sequence.
+        config: a measuring configuration (`msjax.vio.configs`, not a composition) or its
+            name: "visible", "thermal", "multispectral" or "fourway".
+        num_frames: N, the pairs (k, k+1) for k < N - 1.
+        seed: RANSAC keys: `jax.random.key(seed)` split into one key per pair.
+        progress: tqdm bar.
+        frontend_options: keyword arguments of `vision.Frontend`.
+        vo_options: the back-end's `stereo_vo.VoOptions` (threshold, priors, ...), or a mapping
+            of its fields; None: the defaults.
+        min_inliers: fewer BA inliers than this and the pair is not measured (`MIN_INLIERS`).
+        workers: front-end threads (`_frontend_outputs`); None: one per CPU core, at most 4.
+        gyro_check: with an IMU in `seq`, the configuration is not measured at all (every pair
+            `inconsistent_with_gyro`) when its `gyro_consistency` exceeds this
+            (`GYRO_CONSISTENCY`); None: no check.
+
+    Returns:
+        `VisualMeasurements` in the body frame.
+    """
+    cfg = configs.get(config)
+    if cfg.frontend is None:
+        raise ValueError(f"{cfg.name} is a composition: measure each of its parts")
+    reference = cfg.reference_camera(seq)
+    t0 = time.perf_counter()
+    fe, outs = _frontend_outputs(seq, cfg.frontend, num_frames, dict(frontend_options or {}),
+                                 workers, progress)  # fmt: skip
+    t1 = time.perf_counter()
+    stack = {f: np.stack([np.asarray(getattr(o, f)) for o in outs])
+             for f in ("points", "pixels", "pixels_right", "mask", "mask_right")}  # fmt: skip
+    fe_status = np.asarray([int(o.status) for o in outs])
+    opts = VoOptions.of(vo_options)
+    if opts.dt is None and (opts.max_speed is not None or opts.max_rate is not None):
+        times = np.asarray(seq.cameras[reference].timestamps)
+        opts = opts.replace(dt=float(np.median(np.diff(times[:num_frames]))))
+    keys = jax.random.split(jax.random.key(seed), num_frames - 1)
+    good = (fe_status == 0)[:, None]
+    stack["mask"] = stack["mask"] & good
+    stack["mask_right"] = stack["mask_right"] & stack["mask"]
+    camera = type(fe.camera)(*(np.asarray(v, np.float64) for v in fe.camera))
+    z, z_cov, inliers, vo_status = _run_backend(
+        opts,
+        keys,
+        stack,
+        camera,
+        np.asarray(float(fe.baseline)),
+        fe.body_from_camera,
+    )
+    finite = np.all(np.isfinite(z), axis=1) & np.all(np.isfinite(z_cov), axis=(1, 2))
+    ok = (fe_status == 0) & (vo_status == 0) & finite & (inliers >= min_inliers)
+    consistency = None
+    if gyro_check is not None and seq.imu is not None:
+        times = np.asarray(seq.cameras[reference].timestamps)[:num_frames]
+        rg = gyro_rotations(seq.imu.timestamps, seq.imu.gyro, times)
+        nis = gyro_nis(np.where(ok[:, None], z, 0.0), np.where(ok[:, None, None], z_cov, np.eye(6)),
+                       rg, np.diff(times), gyro_noise_density=GYRO_NOISE_DENSITY)  # fmt: skip
+        consistency = gyro_consistency(nis, ok)
+        ok, vo_status = gyro_gate(ok, vo_status, consistency, gyro_check)
+    z = np.where(ok[:, None], z, 0.0)
+    z_cov = np.where(ok[:, None, None], z_cov, _BIG * np.eye(6))
+    t2 = time.perf_counter()
+    return VisualMeasurements(
+        z, z_cov, ok, fe_status, vo_status, inliers,
+        {"frontend_s": t1 - t0, "backend_s": t2 - t1}, consistency,
+    )  # fmt: skip
