@@ -8,7 +8,7 @@ per configuration and method, averaged over the four trajectories of each class 
 checks issue 5's acceptance:
 
 1. every configuration runs to the end (status ok for INS, VO and EKF) on every sequence; a VO
-   and EKF that ran but were given no VO measurement (`msjax.vio.report.NO_MEASUREMENTS`, e.g. a
+   and EKF that ran but were given no VO measurement (`msjax.studies.report.NO_MEASUREMENTS`, e.g. a
    VO that reported `inconsistent_with_gyro` for every pair) ran to the end and say so;
 2. on `*-none-*` sequences, EKF ATE < min(VO ATE, INS ATE) (per sequence and configuration);
    where the configuration's VO measured no pair at all (its status counts say why, e.g.
@@ -38,7 +38,8 @@ import numpy as np  # noqa: E402
 from _common import machine, write_results  # noqa: E402
 
 from msjax.data import synthetic  # noqa: E402
-from msjax.vio import pipeline, report  # noqa: E402
+from msjax.studies import report  # noqa: E402
+from msjax.vio import pipeline  # noqa: E402
 
 SINGLE = ("visible", "thermal")
 """The single modalities `union` is compared with (check 3)."""

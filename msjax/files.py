@@ -62,9 +62,9 @@ def warn_corrupt(path: PathLike, problem: str) -> None:
 
 
 def _version() -> str:
-    import msjax
+    from msjax.version import __version__
 
-    return msjax.__version__
+    return __version__
 
 
 def _tmp_sibling(path: pathlib.Path) -> pathlib.Path:

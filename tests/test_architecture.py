@@ -28,6 +28,7 @@ MAX_LINES = 500
 # longest matching key wins, so a module can sit above the rest of its package.
 FLOORS: dict[str, int] = {
     "msjax.errors": 0,
+    "msjax.version": 0,
     "msjax.status": 0,
     "msjax.files": 0,
     "msjax.geometry": 0,
@@ -50,7 +51,7 @@ FLOORS: dict[str, int] = {
 }
 
 FLOOR_NAMES = {
-    0: "0 (errors, status, files, geometry)",
+    0: "0 (errors, version, status, files, geometry)",
     1: "1 (kinematics)",
     2: "2 (filters, ba, nets models, eval metrics)",
     3: "3 (data)",
@@ -64,61 +65,16 @@ FLOOR_NAMES = {
 # Keep one line of reason per entry; remove an entry when its import is fixed.
 KNOWN_VIOLATIONS: dict[tuple[str, str, str], str] = {
     # --- upward imports ---
-    ("msjax/files.py", "msjax", "msjax"): (
-        "lazy `import msjax` for __version__ (floor 0 -> 7); move the version into a floor-0 module"
-    ),
-    ("msjax/nets/abstraction.py", "msjax.nets.data", "Pairs"): (
-        "the Pairs container lives in training data (2 -> 6); move Pairs below the models"
-    ),
     ("msjax/nets/abstraction.py", "msjax.nets.train", "train"): (
         "lazy import of the training loop for fit (2 -> 6); the fit recipe belongs in training code"
-    ),
-    ("msjax/nets/autoencoder.py", "msjax.nets.data", "Pairs"): (
-        "the Pairs container lives in training data (2 -> 6); move Pairs below the models"
-    ),
-    ("msjax/nets/deepvio.py", "msjax.nets.data", "Pairs"): (
-        "the Pairs container lives in training data (2 -> 6); move Pairs below the models"
     ),
     ("msjax/nets/deepvio.py", "msjax.nets.train", "train"): (
         "lazy import of the training loop for fit_staged (2 -> 6); move fit_staged to training code"
     ),
-    ("msjax/nets/flow.py", "msjax.nets.data", "Pairs"): (
-        "the Pairs container lives in training data (2 -> 6); move Pairs below the models"
-    ),
-    ("msjax/nets/fusion.py", "msjax.nets.data", "Pairs"): (
-        "the Pairs container lives in training data (2 -> 6); move Pairs below the models"
-    ),
     ("msjax/nets/fusion.py", "msjax.nets.train", "train"): (
         "lazy imports of the training loop for the fit recipes (2 -> 6); move them to training code"
     ),
-    ("msjax/nets/fusion_pose.py", "msjax.nets.data", "Pairs"): (
-        "the Pairs container lives in training data (2 -> 6); move Pairs below the models"
-    ),
-    ("msjax/vio/report.py", "msjax.eval.plots", "plots"): (
-        "lazy import of the plots for the run report (5 -> 6); move the figures up with plots"
-    ),
     # --- private names ---
-    ("msjax/cli/commands.py", "msjax.geometry._study", "_study"): (
-        "the CLI's ransac command runs geometry's private study module; make it public"
-    ),
-    ("msjax/filters/imu.py", "msjax.geometry._utils", "as_float"): (
-        "filters use geometry's private helpers module; make it public (e.g. geometry.arrays)"
-    ),
-    ("msjax/filters/imu.py", "msjax.geometry._utils", "check_last_dims"): (
-        "filters use geometry's private helpers module; make it public (e.g. geometry.arrays)"
-    ),
-    ("msjax/filters/ins.py", "msjax.geometry._utils", "as_float"): (
-        "filters use geometry's private helpers module; make it public (e.g. geometry.arrays)"
-    ),
-    ("msjax/filters/preintegration.py", "msjax.geometry._utils", "as_float"): (
-        "filters use geometry's private helpers module; make it public (e.g. geometry.arrays)"
-    ),
-    ("msjax/filters/state.py", "msjax.geometry._utils", "as_float"): (
-        "filters use geometry's private helpers module; make it public (e.g. geometry.arrays)"
-    ),
-    ("msjax/filters/state.py", "msjax.geometry._utils", "check_last_dims"): (
-        "filters use geometry's private helpers module; make it public (e.g. geometry.arrays)"
-    ),
 }
 
 
@@ -234,7 +190,7 @@ def _private_violations(src: Source) -> list[tuple[tuple[str, str, str], str]]:
         if _is_private(imp.name):
             why = f"the private name {imp.name!r}"
         else:
-            # A private module (msjax.geometry._utils) is for its own package only.
+            # A private module (e.g. msjax.geometry._helpers) is for its own package only.
             parts = imp.module.split(".")
             for i, part in enumerate(parts):
                 owner = ".".join(parts[:i])
@@ -301,7 +257,7 @@ def test_the_checks_can_fail() -> None:
         "    from msjax import cli\n"
         "    from msjax.vio.frames import _foo\n"
         "from . import so3\n"
-        "from msjax.geometry._utils import as_float\n"
+        "from msjax.geometry._helpers import as_float\n"
     )
     src = Source("msjax/geometry/fake.py", "msjax.geometry.fake", False, 5, ast.parse(code))
     upward = {key[1] for key, _ in _floor_violations(src)}
@@ -310,4 +266,4 @@ def test_the_checks_can_fail() -> None:
     assert private == [("msjax/geometry/fake.py", "msjax.vio.frames", "_foo")]
     outside = src._replace(path="msjax/filters/fake.py", name="msjax.filters.fake")
     private = [key for key, _ in _private_violations(outside)]
-    assert ("msjax/filters/fake.py", "msjax.geometry._utils", "as_float") in private
+    assert ("msjax/filters/fake.py", "msjax.geometry._helpers", "as_float") in private

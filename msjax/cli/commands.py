@@ -41,9 +41,9 @@ def info(args: argparse.Namespace) -> int:
 
 
 def ransac(args: argparse.Namespace) -> int:
-    from msjax.geometry import _study
+    from msjax.studies import ransac as ransac_study
 
-    report = _study.pnp_ransac_study(
+    report = ransac_study.pnp_ransac_study(
         trials=args.trials,
         num_points=args.points,
         outlier_ratio=args.outliers,
@@ -55,7 +55,7 @@ def ransac(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report, indent=2))
     else:
-        print(_study.format_report(report))
+        print(ransac_study.format_report(report))
     return 0
 
 
@@ -133,7 +133,8 @@ def _persistent_compilation_cache() -> None:
 def run(args: argparse.Namespace) -> int:
     from msjax import files
     from msjax.data import euroc, kitti, synthetic
-    from msjax.vio import pipeline, report
+    from msjax.studies import report
+    from msjax.vio import pipeline
 
     configs = _config_list(args.config)
     if args.config is not None and not configs:

@@ -23,7 +23,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from msjax.filters.state import GRAVITY, constant_like
 from msjax.geometry import quaternion
-from msjax.geometry._utils import as_float, check_last_dims
+from msjax.geometry.arrays import as_float, check_last_dims
 from msjax.kinematics import Kinematics
 
 STANDARD_GRAVITY = 9.80665

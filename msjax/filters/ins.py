@@ -45,7 +45,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from msjax.filters.state import NominalState
 from msjax.geometry import quaternion
-from msjax.geometry._utils import as_float
+from msjax.geometry.arrays import as_float
 
 METHODS = ("euler", "midpoint", "rk4")
 

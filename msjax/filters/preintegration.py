@@ -47,7 +47,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 from msjax.filters.imu import ImuNoise
 from msjax.filters.state import NominalState
 from msjax.geometry import quaternion, so3
-from msjax.geometry._utils import as_float
+from msjax.geometry.arrays import as_float
 
 
 class Preintegrated(NamedTuple):

@@ -20,7 +20,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from msjax.errors import InputError
 from msjax.geometry import quaternion
-from msjax.geometry._utils import as_float, check_last_dims
+from msjax.geometry.arrays import as_float, check_last_dims
 from msjax.geometry.se3 import Pose
 
 ERROR_DIM = 18

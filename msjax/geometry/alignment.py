@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from msjax.geometry import quaternion
-from msjax.geometry._utils import as_float, check_last_dims, lead
+from msjax.geometry.arrays import as_float, check_last_dims, lead
 
 
 class Similarity(NamedTuple):

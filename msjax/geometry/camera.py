@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from msjax.geometry import se3
-from msjax.geometry._utils import as_float, check_last_dims, lead
+from msjax.geometry.arrays import as_float, check_last_dims, lead
 
 
 class PinholeCamera(NamedTuple):

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from msjax.geometry import so3
-from msjax.geometry._utils import as_float, check_last_dims, lead
+from msjax.geometry.arrays import as_float, check_last_dims, lead
 from msjax.geometry.camera import PinholeCamera
 from msjax.geometry.triangulation import triangulate_dlt
 

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from msjax.geometry import quaternion, se3
-from msjax.geometry._utils import as_float, check_last_dims, cross
+from msjax.geometry.arrays import as_float, check_last_dims, cross
 from msjax.geometry.pnp_refine import refine_gauss_newton, with_implicit_gradient
 
 __all__ = ["P3PSolutions", "dlt_pnp", "p3p", "refine_gauss_newton", "with_implicit_gradient"]

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from msjax.geometry import se3, so3
-from msjax.geometry._utils import as_float, check_last_dims
+from msjax.geometry.arrays import as_float, check_last_dims
 from msjax.geometry.camera import PinholeCamera, project
 
 

@@ -14,7 +14,7 @@ caller's finiteness or status check sees it (`normalize_checked` also returns th
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from msjax.geometry._utils import as_float, check_last_dims, cross, small_angle_threshold
+from msjax.geometry.arrays import as_float, check_last_dims, cross, small_angle_threshold
 
 
 def multiply(p: Float[ArrayLike, "*b 4"], q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 4"]:

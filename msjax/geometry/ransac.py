@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
 from msjax.geometry import se3
-from msjax.geometry._utils import as_float, check_last_dims
+from msjax.geometry.arrays import as_float, check_last_dims
 from msjax.geometry.camera import PinholeCamera, bearings, normalize_pixels, project
 from msjax.geometry.pnp import dlt_pnp, p3p, refine_gauss_newton, with_implicit_gradient
 from msjax.status import Code, Status

@@ -16,7 +16,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from msjax.errors import InputError
 from msjax.geometry import quaternion, so3
-from msjax.geometry._utils import as_float, check_last_dims, matvec
+from msjax.geometry.arrays import as_float, check_last_dims, matvec
 
 
 class Pose(NamedTuple):

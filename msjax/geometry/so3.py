@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from msjax.geometry import quaternion
-from msjax.geometry._utils import as_float, check_last_dims, small_angle_threshold
+from msjax.geometry.arrays import as_float, check_last_dims, small_angle_threshold
 
 
 def hat(w: Float[ArrayLike, "*b 3"]) -> Float[Array, "*b 3 3"]:

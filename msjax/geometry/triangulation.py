@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from msjax.geometry._utils import as_float, check_last_dims, lead
+from msjax.geometry.arrays import as_float, check_last_dims, lead
 from msjax.geometry.camera import StereoRig
 
 

@@ -35,13 +35,14 @@ from msjax.nets import (
 from msjax.nets.abstraction import AbstractionNet, PoseModel, eliminate_errors
 from msjax.nets.autoencoder import Autoencoder, Odometry, to_odometry
 from msjax.nets.checkpoint import Checkpoint
-from msjax.nets.data import Pairs, tno_pairs
+from msjax.nets.data import tno_pairs
 from msjax.nets.deepvio import DeepVIO, fit_staged
 from msjax.nets.flow import FlowNetS
 from msjax.nets.fusion import FuseNet, product_of_gaussians
 from msjax.nets.fusion_pose import ConvNet, LatentNet, VoNet
 from msjax.nets.layers import MLP, ConvBlock, DeconvBlock, LSTMStack, count_params
 from msjax.nets.losses import balanced_bce, endpoint_error, gaussian_kl, pose_loss, ssim
+from msjax.nets.pairs import Pairs
 from msjax.nets.registry import REGISTRY, Recipe
 from msjax.nets.train import TrainResult, TrainStatus, fit
 

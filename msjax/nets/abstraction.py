@@ -83,7 +83,7 @@ from msjax.nets.abstraction_model import (
     tie,
     trainable,
 )
-from msjax.nets.data import Pairs
+from msjax.nets.pairs import Pairs
 
 Stage = Literal["abstraction", "pose", "thermal"]
 LossOut = tuple[Array, tuple[eqx.nn.State, dict[str, Array]]]

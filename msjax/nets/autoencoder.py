@@ -52,7 +52,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from msjax.nets import layers, losses
-from msjax.nets.data import Pairs
+from msjax.nets.pairs import Pairs
 
 Config = Literal["small", "faithful"]
 

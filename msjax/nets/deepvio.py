@@ -50,7 +50,6 @@ import optax
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from msjax.nets import flow, layers, losses
-from msjax.nets.data import Pairs
 from msjax.nets.deepvio_model import (
     DROPOUT,
     GRAVITY,
@@ -68,6 +67,7 @@ from msjax.nets.deepvio_model import (
     SuperResolution,
     make,
 )
+from msjax.nets.pairs import Pairs
 
 LAMBDA = 2.0
 """Rotation weight of the pose loss in thesis 4.1 (eq. 55-56)."""

@@ -39,7 +39,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from msjax.nets import layers, losses
-from msjax.nets.data import Pairs
+from msjax.nets.pairs import Pairs
 
 KERNELS = (11, 7, 5, 3, 3, 3, 3, 3, 3)
 """Encoder kernels conv1 ... conv6 (thesis Table 2)."""

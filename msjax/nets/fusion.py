@@ -44,7 +44,7 @@ import optax
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from msjax.nets import layers, losses
-from msjax.nets.data import Pairs
+from msjax.nets.pairs import Pairs
 
 Config = Literal["small", "faithful"]
 

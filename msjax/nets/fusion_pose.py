@@ -43,8 +43,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, PRNGKeyArray
 
 from msjax.nets import layers, losses
-from msjax.nets.data import Pairs
 from msjax.nets.fusion import ENCODER_CHANNELS, Fused, FuseNet, input_resolution
+from msjax.nets.pairs import Pairs
 
 POSE_CHANNELS: dict[str, tuple[int, int, int]] = {"small": (8, 16, 32), "faithful": (64, 128, 256)}
 """Convolution channels of VoNet (Table 7) and ConvNet (Table 9)."""

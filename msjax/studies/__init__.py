@@ -9,6 +9,8 @@
 - `euroc_bias`, `kitti_gps`, `real_data`: the ESKF on real data (`benchmarks/real_data.py`):
   EuRoC V1_02 gyro-bias estimation and INS drift, KITTI 00 IMU + GPS scored by the folder
   README's protocol, and the timeline, input and pose helpers they share.
+- `ransac`: the seeded PnP-RANSAC accuracy study (`msjax ransac`).
+- `report`: the run report of `msjax run` (table, `summary.json`, TUM files and plots).
 """
 
 from msjax.studies import (

@@ -44,7 +44,7 @@ IMU and ground truth are optional (DESIGN.md §9), and what is absent says why i
   EKF, which need a start state (velocity, attitude to gravity) that msjax cannot yet find by
   itself, are `ABSENT_NO_START`; the VO trajectory is computed and its entry has the status
   `UNSCORED` with every metric None. `UNSCORED` is an estimate, not a failure
-  (`msjax.vio.report.any_measured` counts it).
+  (`msjax.studies.report.any_measured` counts it).
 With both present the run is exactly the one described above.
 
 Metrics (`msjax.eval.metrics`): ATE after SE(3) Umeyama alignment (evo's `evo_ape -a`, metres),

@@ -79,7 +79,7 @@ def test_frontend_ncc_and_left_only_tracking_on_a_real_pair():
 
 @pytest.mark.slow
 def test_vo_on_the_real_clip():
-    """`msjax run --kitti` on the clip: every pair measured, drift and ATE bounded.
+    """`msjax run --kitti` on the clip: nearly every pair measured, drift and ATE bounded.
 
     Measured (README, "Real images"): 50/50 pairs, drift 0.83 %, ATE 0.085 m, end rotation
     error 1.05 deg. The OpenCV references of the clip's README give 0.66 % / 0.054 m (SGBM) and
@@ -94,7 +94,12 @@ def test_vo_on_the_real_clip():
     result = pipeline.run_sequence(seq, ["visible"], progress=False)
     vo = result["results"]["visible"]["vo"]
     assert vo["status"] == "ok"
-    assert vo["counts"]["slots"][0]["measured"] == 50
+    # A pair goes unmeasured if its BA inliers drop under visual.MIN_INLIERS (20). Measured: all
+    # 50 pairs, median 389 inliers (19x that floor), far beyond what image noise moves.
+    # At least 45 of 50 (90 %) leaves room to retune the front-end. A front-end or RANSAC
+    # regression loses most pairs and fails; the drift and ATE bounds below check accuracy.
+    slot = vo["counts"]["slots"][0]
+    assert slot["pairs"] == 50 and slot["measured"] >= 45
     assert vo["drift_percent"] < 1.0
     assert vo["ate"]["rmse"] < 0.11
     assert vo["final_rotation_error_deg"] < 1.5

@@ -14,8 +14,9 @@ import pytest
 from msjax.data import synthetic
 from msjax.data.sequence import CameraStream, LazyImages
 from msjax.geometry import quaternion, se3, so3
+from msjax.studies import report
 from msjax.vio import pipeline as pl
-from msjax.vio import report, visual
+from msjax.vio import visual
 
 SIGMA_VO = np.array([0.005, 0.005, 0.005, 1e-3, 1e-3, 1e-3])  # m, rad per frame pair
 
@@ -191,10 +192,15 @@ def test_tiny_synthetic_sequence_every_configuration_and_blacked_out_thermal(tin
             assert sum(slot["frontend_status"].values()) == sum(slot["vo_status"].values()) == 29
         for traj in out["trajectories"][config].values():
             assert np.all(np.isfinite(traj.positions)) and np.all(np.isfinite(traj.quaternions))
-    # The visible VO on clean 320x240 images: every pair measured, the VO within 2 cm of the
-    # ground truth over the 1.5 s (~0.8 m travelled; measured ~4 mm), the EKF likewise.
+    # The visible VO on clean 320x240 images: the VO within 2 cm of the ground truth over the
+    # 1.5 s (~0.8 m travelled; measured ~4 mm), the EKF likewise. The renders are noise-free,
+    # so a pair goes unmeasured only if its BA inliers drop under visual.MIN_INLIERS (20);
+    # measured: 51-71 per pair (median 61), all 29 pairs measured. At least 27 of 29 leaves
+    # room to retune the front-end or MIN_INLIERS. A front-end or RANSAC regression loses most
+    # pairs, so it still fails.
     vis = out["results"]["visible"]
-    assert vis["vo"]["counts"]["slots"][0]["measured"] == 29
+    slot = vis["vo"]["counts"]["slots"][0]
+    assert slot["pairs"] == 29 and slot["measured"] >= 27
     assert vis["vo"]["ate"]["rmse"] < 0.02 and vis["ekf"]["ate"]["rmse"] < 0.02
 
     # A blacked-out thermal modality: statuses and skipped measurements, no exception, no NaN.

@@ -12,8 +12,9 @@ import pytest
 
 from msjax.data import synthetic, tum
 from msjax.geometry import quaternion, so3
+from msjax.studies import report
 from msjax.vio import pipeline as pl
-from msjax.vio import report, visual
+from msjax.vio import visual
 
 FRAMES = 5
 

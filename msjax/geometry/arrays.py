@@ -1,4 +1,4 @@
-"""Small private helpers shared by the geometry modules."""
+"""Array helpers shared by the geometry modules and the filters (float conversion, shape checks)."""
 
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike

@@ -1,4 +1,4 @@
-"""Reporting of msjax.vio.report on small hand-made `run_sequence` results.
+"""Reporting of msjax.studies.report on small hand-made `run_sequence` results.
 
 The statuses a result can carry: "ok", the pipeline's `ABSENT_NO_IMU` / `ABSENT_NO_START` and
 `UNSCORED`, "failed: ...", and the report's own `NO_MEASUREMENTS` (derived from the counts).
@@ -17,7 +17,7 @@ import pytest
 from msjax.data import tum
 from msjax.eval import plots
 from msjax.kinematics import Trajectory
-from msjax.vio import report
+from msjax.studies import report
 from msjax.vio.pipeline import ABSENT_NO_IMU, ABSENT_NO_START, UNSCORED
 
 FAILED = "failed: ValueError: boom"
