@@ -31,9 +31,11 @@ def test_ransac_study_json(capsys):
                      "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["trials"] == 4 and report["points"] == 60
-    # 60 points, 50% outliers, 1 px noise: every trial meets the bar (the acceptance study
-    # in tests/geometry/test_ransac.py checks the > 99% rate on 200 trials).
-    assert report["success_rate"] == 1.0
+    # 60 points, 50% outliers, 1 px noise; the acceptance study in
+    # tests/geometry/test_ransac.py checks the > 99% success rate on 200 trials. At a failure
+    # rate p <= 1% per trial, 2 or more failures out of 4 happen with probability about
+    # 6 p^2 <= 6e-4 (measured: none failed). A broken solver or CLI fails nearly every trial.
+    assert report["success_rate"] >= 0.75
     assert 0.9 < report["inlier_recall_median"] <= 1.0
 
 

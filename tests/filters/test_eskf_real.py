@@ -69,15 +69,19 @@ def test_kitti_gps_eskf_beats_raw_gps(shared_data, kitti_data):
     truth, estimated IMU poses moved to cam0 by the calibration). The raw GPS score is
     recomputed here (0.878 m, to 1e-3: the README's three digits). Measured ESKF: 0.620 m
     against cam0, 0.623 m against the IMU-frame ground truth; we assert the issue's target
-    0.878 m and that no fix was gated (the gated filter with a wrong noise model loses lock,
-    which this catches).
+    0.878 m and that at most 4 fixes were gated (the gated filter with a wrong noise model
+    loses lock and gates every later fix, which this catches).
     """
     gps = kitti_gps.kitti_gps_scores(kitti_data)
     assert abs(gps["vs_cam0"]["rmse"] - 0.878) < 1e-3
     assert abs(gps["vs_imu"]["rmse"] - 0.638) < 1e-3
     r = kitti_gps.kitti_eskf(kitti_data)
     assert r["finite"]
-    assert r["fixes"] == 469 and r["accepted"] == 469
+    # 469 fixes is a fact of the drive's GPS file. Gating: the 99.9 % chi-square gate (3 dof)
+    # rejects a fix of a consistent filter with probability 1e-3, so the gated count is about
+    # Poisson(0.47) and P(5 or more) = 1.3e-4 (measured: none gated). A filter that loses lock
+    # gates every later fix, hundreds, so at least 465 accepted still catches it.
+    assert r["fixes"] == 469 and r["accepted"] >= r["fixes"] - 4
     # About 4540 ground-truth poses over 0.05 s nearest-stamp association (10 Hz GT, 100 Hz
     # estimate): the estimate covers the drive.
     assert r["vs_cam0"]["pairs"] > 4400

@@ -8,7 +8,7 @@ import optax
 import pytest
 
 from msjax.nets import checkpoint
-from tests.nets import test_train as tt
+from tests.nets.helpers import make_tiny
 
 OPT = optax.adam(1e-3)
 
@@ -16,7 +16,7 @@ OPT = optax.adam(1e-3)
 @pytest.fixture(scope="module")
 def trees():
     """A tiny model with batch norm and dropout, its state and a non-trivial Adam state."""
-    model, state = tt.make_tiny(key=jax.random.key(0))
+    model, state = make_tiny(key=jax.random.key(0))
     params = eqx.filter(model, eqx.is_inexact_array)
     grads = jax.tree.map(lambda x: jnp.full_like(x, 0.25), params)
     opt_state = OPT.init(params)

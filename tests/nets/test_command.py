@@ -12,16 +12,16 @@ import pytest
 from msjax import cli, files
 from msjax.cli import train as command
 from msjax.nets import checkpoint, registry
-from tests.nets import test_train as tt
+from tests.nets import helpers
 
 TINY_RECIPE = registry.Recipe(("traj1-none-empty",), 2.0, (96, 72), 8, 3e-2, 20, every=10)
 
 
 def make_tiny(config="small", *, key):
-    """The contract's `make` for the tiny test model of test_train (one config only)."""
+    """The contract's `make` for the tiny test model of tests/nets/helpers.py (one config only)."""
     if config != "small":
         raise ValueError(f"config must be 'small', got {config!r}")
-    return tt.make_tiny(key=key)
+    return helpers.make_tiny(key=key)
 
 
 @pytest.fixture
@@ -41,7 +41,7 @@ def tiny_registry(monkeypatch):
     return entry
 
 
-tiny_loss, tiny_evaluate = tt.tiny_loss, tt.tiny_evaluate
+tiny_loss, tiny_evaluate = helpers.tiny_loss, helpers.tiny_evaluate
 
 
 def head_only(model):
@@ -72,8 +72,8 @@ def test_train_command_end_to_end(tiny_registry, tmp_path, capsys):
     like = make_tiny(key=jax.random.key(0))
     first = checkpoint.load(out / "all.eqx", *like, _opt(like[0], "all"))
     second = checkpoint.load(out / "head.eqx", *like, _opt(like[0], "head"))
-    assert tt.leaves_equal(first.model.conv, second.model.conv)
-    assert not tt.leaves_equal(first.model.head, second.model.head)
+    assert helpers.leaves_equal(first.model.conv, second.model.conv)
+    assert not helpers.leaves_equal(first.model.head, second.model.head)
 
     # --resume of a finished run trains nothing and reproduces the summary.
     assert cli.main(argv + ["--resume", "--quiet"]) == 0

@@ -7,12 +7,8 @@ import numpy as np
 import pytest
 
 from msjax.nets import data, deepvio, layers
-
-from .test_flow import _faithful_count as _flow_count
-
-
-def _conv(c_in, c_out, k, bias):
-    return c_in * c_out * k * k + (c_out if bias else 0)
+from tests.nets.helpers import flownet_conv as _conv
+from tests.nets.helpers import flownet_faithful_count as _flow_count
 
 
 def _dense(a, b):

@@ -8,37 +8,14 @@ import optax
 import pytest
 
 from msjax.nets import data, flow, layers, losses, train
-
-
-def _conv(c_in, c_out, k, bias):
-    return c_in * c_out * k * k + (c_out if bias else 0)
-
-
-def _faithful_count() -> int:
-    """FlowNetS with Table 2's encoder, counted by hand from the layer list."""
-    enc_in = (2, 64, 128, 256, 256, 512, 512, 512, 512)
-    enc_out = (64, 128, 256, 256, 512, 512, 512, 512, 1024)
-    kernels = (11, 7, 5, 3, 3, 3, 3, 3, 3)
-    # Encoder convs have no bias; each batch norm adds gamma and beta (2 c).
-    encoder = sum(
-        _conv(a, b, k, False) + 2 * b for a, b, k in zip(enc_in, enc_out, kernels, strict=True)
-    )
-    # Decoder level inputs: conv6 (1024), then skip + deconv + 2 flow channels:
-    # 512 + 512 + 2, 512 + 256 + 2, 256 + 128 + 2, 128 + 64 + 2.
-    level_in = (1024, 1026, 770, 386, 194)
-    predict = sum(_conv(c, 2, 3, True) for c in level_in)  # 3x3 -> 2, with bias
-    deconv = sum(
-        _conv(c, d, 4, True) for c, d in zip(level_in[:4], (512, 256, 128, 64), strict=True)
-    )
-    upflow = 4 * _conv(2, 2, 4, False)  # 4x4, 2 -> 2, no bias
-    return encoder + predict + deconv + upflow
+from tests.nets.helpers import flownet_faithful_count
 
 
 def test_faithful_parameter_count(key):
     model, _ = eqx.filter_eval_shape(flow.make, "faithful", key=key)
     # 29 435 354 = encoder 14 809 600 + predict 61 210 + deconv 14 564 288 + upflow 256.
-    assert _faithful_count() == 29_435_354
-    assert layers.count_params(model) == _faithful_count()
+    assert flownet_faithful_count() == 29_435_354
+    assert layers.count_params(model) == flownet_faithful_count()
     assert [b.conv.kernel_size for b in model.encoder] == [(k, k) for k in flow.KERNELS]
     assert [b.conv.padding for b in model.encoder] == [((p, p), (p, p)) for p in flow.PADDINGS]
     assert [b.conv.out_channels for b in model.encoder] == list(flow.CHANNELS["faithful"])

@@ -8,6 +8,7 @@ import optax
 import pytest
 
 from msjax.nets import data, fusion, layers
+from tests.nets.helpers import fusenet_count
 
 
 @eqx.filter_jit
@@ -69,34 +70,16 @@ def test_product_of_gaussians_rejects_mismatch():
 # --------------------------------------------------------------------------- faithful tables
 
 
-def _conv(k, c_in, c_out, bn=True):
-    """Parameters of a k x k convolution: no bias with batch norm (2 c_out affine instead)."""
-    return k * k * c_in * c_out + (2 * c_out if bn else c_out)
-
-
-def _dense(widths):
-    return sum(a * b + b for a, b in zip(widths[:-1], widths[1:], strict=True))
-
-
-def _fusenet_count(h, w, c1=64, c2=128, c3=256):
-    encoder = _conv(3, 1, c1) + _conv(3, c1, c2) + _conv(3, c2, c3)
-    gaussian = 2 * (c3 * (h // 8) * (w // 8) + c3)  # depthwise weights + bias, for μ and log σ²
-    expand = 2 * c3 * (h // 8) * (w // 8)  # V and B maps
-    decoder = _conv(4, c3, 2 * c2) + _conv(4, 2 * c2, 2 * c1) + _conv(4, 2 * c1, c1)
-    out = _conv(3, c1, 1, bn=False)
-    return 2 * encoder + 2 * gaussian + expand + decoder + out
-
-
 @pytest.fixture(scope="module")
 def faithful_fusenet():
     key = jax.random.key(0)
     return eqx.filter_eval_shape(fusion.make_fusenet, "faithful", key=key)[0]
 
 
-def test_faithful_fusenet_count(faithful_fusenet):
+def test_faithfulfusenet_count(faithful_fusenet):
     # 320 x 384 (height x width): third blocks 256 x 40 x 48.
     assert faithful_fusenet.resolution == (384, 320)
-    assert layers.count_params(faithful_fusenet) == _fusenet_count(320, 384)
+    assert layers.count_params(faithful_fusenet) == fusenet_count(320, 384)
     assert faithful_fusenet.gaussian_visible.w_mu.shape == (256, 40, 48)
 
 
@@ -108,15 +91,6 @@ def test_small_shapes(key):
     assert fused.image.shape == (3, 1, 72, 96)
     assert fused.mu.shape == fused.z.shape == (3, 32)
     assert fused.block3.shape == (3, 2, 32, 9, 12)
-
-
-def _arrays(tree) -> list:
-    return [np.asarray(x) for x in jax.tree_util.tree_leaves(eqx.filter(tree, eqx.is_array))]
-
-
-def _same(a, b) -> bool:
-    la, lb = _arrays(a), _arrays(b)
-    return len(la) == len(lb) > 0 and all(np.array_equal(x, y) for x, y in zip(la, lb, strict=True))
 
 
 def test_bad_arguments(key, tiny_fusenet):

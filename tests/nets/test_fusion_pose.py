@@ -8,7 +8,7 @@ import optax
 import pytest
 
 from msjax.nets import data, fusion_pose, layers, train
-from tests.nets.test_fusion import _conv, _dense, _fusenet_count, _same
+from tests.nets.helpers import dense_chain, fusenet_conv, fusenet_count, same_arrays
 
 _HEAD = [4000, 3500, 3000, 2000, 1500, 500, 6]  # Tables 7-9, Dense 1-7
 
@@ -40,8 +40,8 @@ def test_faithful_vonet_is_table7(faithful_pose):
     # Flatten 7680 = 256 x 5 x 6 at 320 x 384: 320 -> 79 -> 20 -> 5, 384 -> 95 -> 24 -> 6.
     assert [lin.in_features for lin in m.head.layers] == [7680, *_HEAD[:-1]]
     assert m.head.layers[-1].out_features == 6
-    convs = _conv(5, 2, 64) + _conv(3, 64, 128) + _conv(3, 128, 256)
-    expected = convs + _dense([7680, *_HEAD]) + _fusenet_count(320, 384)
+    convs = fusenet_conv(5, 2, 64) + fusenet_conv(3, 64, 128) + fusenet_conv(3, 128, 256)
+    expected = convs + dense_chain([7680, *_HEAD]) + fusenet_count(320, 384)
     assert layers.count_params(m) == expected
 
 
@@ -49,7 +49,7 @@ def test_faithful_latentnet_is_table8(faithful_pose):
     m = faithful_pose["latentnet"]
     # Flatten 512 = two fused 256-dimensional latents.
     assert [lin.in_features for lin in m.dense] == [512, *_HEAD[:-1]]
-    assert layers.count_params(m) == _dense([512, *_HEAD]) + _fusenet_count(320, 384)
+    assert layers.count_params(m) == dense_chain([512, *_HEAD]) + fusenet_count(320, 384)
 
 
 def test_faithful_convnet_is_table9_as_read(faithful_pose):
@@ -59,8 +59,8 @@ def test_faithful_convnet_is_table9_as_read(faithful_pose):
     rows = [(5, 2, 2, 1024, 64), (3, 2, 1, 64, 128), (3, 2, 1, 128, 256)]
     _assert_convs(m.convs.blocks, rows)
     assert m.head.layers[0].in_features == 7680
-    convs = _conv(5, 1024, 64) + _conv(3, 64, 128) + _conv(3, 128, 256)
-    assert layers.count_params(m) == convs + _dense([7680, *_HEAD]) + _fusenet_count(320, 384)
+    convs = fusenet_conv(5, 1024, 64) + fusenet_conv(3, 64, 128) + fusenet_conv(3, 128, 256)
+    assert layers.count_params(m) == convs + dense_chain([7680, *_HEAD]) + fusenet_count(320, 384)
 
 
 def test_pose_net_embeds_pretrained_fusenet(key, tiny_fusenet):
@@ -72,8 +72,8 @@ def test_pose_net_embeds_pretrained_fusenet(key, tiny_fusenet):
         lambda x: x + 0.5 if jnp.issubdtype(x.dtype, jnp.inexact) else x, fstate
     )
     model, state = fusion_pose.make_latentnet(key=key, fusenet=fusenet, fusenet_state=fstate)
-    assert _same(model.fusenet, fusenet)
-    assert _same(state.substate(model.fusenet), fstate)
+    assert same_arrays(model.fusenet, fusenet)
+    assert same_arrays(state.substate(model.fusenet), fstate)
     spec = fusion_pose.trainable(model)
     assert not any(jax.tree_util.tree_leaves(spec.fusenet))
     assert all(jax.tree_util.tree_leaves(eqx.tree_at(lambda m: m.fusenet, spec, None)))
@@ -118,8 +118,8 @@ def test_pose_nets_learn_with_frozen_fusenet(name, steps, lr, factor, synthetic_
                     key=jax.random.key(3), valid=valid, evaluate_fn=evaluate, every=steps,
                     filter_spec=fusion_pose.trainable(model), progress=False)  # fmt: skip
     # Frozen FuseNet: bit-identical leaves (filter spec) and untouched running statistics.
-    assert _same(res.model.fusenet, fusenet)
-    assert _same(res.state.substate(res.model.fusenet), fstate)
+    assert same_arrays(res.model.fusenet, fusenet)
+    assert same_arrays(res.state.substate(res.model.fusenet), fstate)
     first, last = res.history["loss"][0], float(np.mean(res.history["loss"][-5:]))
     v = res.validation
     print(name, "loss", first, "->", last, "valid", {k: round(float(x), 5) for k, x in v.items()})

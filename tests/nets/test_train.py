@@ -2,60 +2,15 @@
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
 
-from msjax.nets import data, losses, train
+from msjax.nets import data, train
+from tests.nets.helpers import leaves_equal, make_tiny, tiny_evaluate, tiny_loss
 
-F32 = jnp.float32
 RES = (16, 12)  # (width, height): tiny images, one compile of the step per test module
 N_PAIRS = 24
-
-
-class Tiny(eqx.Module):
-    """A real (tiny) pose network with batch norm and dropout: conv -> BN -> pool -> head."""
-
-    conv: eqx.nn.Conv2d
-    norm: eqx.nn.BatchNorm
-    drop: eqx.nn.Dropout
-    head: eqx.nn.Linear
-
-    def __init__(self, *, key):
-        k1, k2 = jax.random.split(key)
-        self.conv = eqx.nn.Conv2d(2, 4, 3, stride=2, padding=1, key=k1, dtype=F32)
-        self.norm = eqx.nn.BatchNorm(4, "batch", momentum=0.9, mode="batch", dtype=F32)
-        self.drop = eqx.nn.Dropout(0.1)
-        self.head = eqx.nn.Linear(8, 6, key=k2, dtype=F32)
-
-    def __call__(self, x, state, *, key=None, inference=False):
-        h, state = self.norm(self.conv(x.astype(F32)), state, inference=inference)
-        h = jax.nn.leaky_relu(h, 0.1)
-        h = jnp.concatenate([jnp.mean(h, axis=(1, 2)), jnp.std(h, axis=(1, 2))])
-        h = self.drop(h, key=key, inference=inference or key is None)
-        return self.head(h), state
-
-
-def make_tiny(*, key):
-    return eqx.nn.make_with_state(Tiny)(key=key)
-
-
-def tiny_loss(model, state, batch, *, key):
-    keys = jax.random.split(key, batch.pose.shape[0])
-    pred, state = jax.vmap(model, axis_name="batch", in_axes=(0, None), out_axes=(0, None))(
-        batch.visible, state, key=keys
-    )
-    et, er = losses.vector_errors(pred, batch.pose)
-    loss = losses.pose_loss(pred, batch.pose, 2.0)
-    return loss, (state, {"pose_t": jnp.mean(et), "pose_r": jnp.mean(er)})
-
-
-def tiny_evaluate(model, state, batch):
-    pred, _ = jax.vmap(
-        lambda x: model(x, state, inference=True), axis_name="batch"
-    )(batch.visible)  # fmt: skip
-    return losses.pose_metrics(pred, batch.pose)
 
 
 def learnable_pairs(n, *, seed):
@@ -96,18 +51,6 @@ def run(sets, steps, **kw):
     kw.setdefault("evaluate_fn", tiny_evaluate if kw["valid"] is not None else None)
     return train.fit(model, state, tiny_loss, tr, steps=steps, optimizer=OPT, batch_size=8,
                      key=jax.random.key(3), every=EVERY, progress=False, **kw)  # fmt: skip
-
-
-def leaves_equal(a, b):
-    la, lb = (
-        jax.tree.leaves(eqx.filter(a, eqx.is_array)),
-        jax.tree.leaves(eqx.filter(b, eqx.is_array)),
-    )
-    same = (
-        x.dtype == y.dtype and np.array_equal(np.asarray(x), np.asarray(y))
-        for x, y in zip(la, lb, strict=False)
-    )
-    return len(la) == len(lb) and all(same)
 
 
 def test_fit_lowers_loss_and_beats_zero_motion(sets):
