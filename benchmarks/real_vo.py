@@ -23,6 +23,7 @@ preset's front-end on every pair (detect, stereo, track left, track right), and 
 
 import argparse
 import contextlib
+import dataclasses
 import io
 import pathlib
 import re
@@ -100,12 +101,12 @@ def _reference_row(data: pathlib.Path, disparity: str) -> dict | None:
     }  # fmt: skip
 
 
-def _stages(seq, options: dict) -> dict:
+def _stages(seq, options: vision.FrontendOptions) -> dict:
     """Per-stage counts (median over pairs) and seconds per pair of the preset's front-end."""
     left, right = (seq.cameras[c] for c in seq.stereo_pairs["visible"])
-    fe = vision.Frontend(seq, "visible", **options)
+    fe = vision.Frontend(seq, "visible", options)
     counts = [fe.process(k).counts for k in range(len(left.images) - 1)]
-    o = {**dict(capacity=300, grid=(8, 6), window=21, levels=3, fb_threshold=1.0), **options}
+    o = dataclasses.asdict(options)
     fx, b = float(fe.camera.fx), fe.baseline
     times = {"detect": [], "stereo": [], "track_left": [], "track_right": []}
     for k in range(0, len(left.images) - 1, 5):

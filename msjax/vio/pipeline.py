@@ -105,7 +105,7 @@ from msjax.vio.visual import (
     fuse_vo,
     visual_measurements,
 )
-from msjax.vision.frontend import FrontendStatus
+from msjax.vision.frontend import FrontendOptions, FrontendStatus
 
 # The frames, the INS/EKF and the scoring live in `frames`, `fusion` and `scoring`; their public
 # names are part of this module's API.
@@ -122,14 +122,14 @@ visible and thermal VO in the EKF."""
 METHODS = ("ins", "vo", "ekf")
 
 
-FRONTEND_OPTIONS: dict[str, dict[str, Any]] = {
+FRONTEND_OPTIONS: dict[str, FrontendOptions] = {
     # Real driving at 1226x370 (README, "Real images"): five times the corners of a 640x480
     # image, bucketed over a wide grid; row correlation for stereo; a fourth pyramid level and
     # a 2 px forward-backward check for the large image motion of near points at the borders
     # (at 1 px the check dropped 40 % of the tracks, mostly the near ones that fix the scale);
     # points to 80 m (far points fix the rotation).
-    "kitti": dict(capacity=1500, grid=(16, 5), stereo_matcher="ncc", levels=4,
-                  fb_threshold=2.0, max_depth=80.0),
+    "kitti": FrontendOptions(capacity=1500, grid=(16, 5), stereo_matcher="ncc", levels=4,
+                             fb_threshold=2.0, max_depth=80.0),
 }  # fmt: skip
 """`vision.Frontend` options by `sequence.metadata["source"]` when `run_sequence` gets none
 (other sources: the Frontend's defaults, tuned on the synthetic world)."""
@@ -190,7 +190,7 @@ def run_sequence(
     progress: bool = True,
     model: str = "relative",
     params: VioParams | None = None,
-    frontend_options: Mapping[str, Any] | None = None,
+    frontend_options: FrontendOptions | Mapping[str, Any] | None = None,
     vo_options: VoOptions | Mapping[str, Any] | None = None,
     min_inliers: int = MIN_INLIERS,
     measure: Callable[[str], VisualMeasurements] | None = None,

@@ -35,6 +35,7 @@ from msjax.vio.gyro_check import (
     gyro_rotations,
 )
 from msjax.vio.stereo_vo import VoOptions
+from msjax.vision.frontend import FrontendOptions
 
 __all__ = ["MIN_INLIERS", "visual_measurements"]
 
@@ -114,7 +115,7 @@ def _run_backend(
 
 
 def _frontend_outputs(
-    seq: Sequence, config: str, num_frames: int, options: dict, workers: int | None,
+    seq: Sequence, config: str, num_frames: int, options: FrontendOptions, workers: int | None,
     progress: bool,
 ):
     """`Frontend.process(k)` for k < num_frames - 1, on `workers` threads.
@@ -138,13 +139,13 @@ def _frontend_outputs(
         workers = min(4, os.cpu_count() or 1)
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    fe = vision.Frontend(seq, config, **options)
+    fe = vision.Frontend(seq, config, options)
     blocks = [b for b in np.array_split(np.arange(pairs), min(workers, max(pairs, 1))) if len(b)]
     bar = tqdm(total=pairs, desc=f"{seq.name} {config}", unit="frame", disable=not progress,
                leave=False)  # fmt: skip
 
     def run(i: int, block: np.ndarray):
-        f = fe if i == 0 else vision.Frontend(seq, config, **options)
+        f = fe if i == 0 else vision.Frontend(seq, config, options)
         out = []
         for k in block:
             out.append(f.process(int(k)))
@@ -169,7 +170,7 @@ def visual_measurements(
     *,
     seed: int = 0,
     progress: bool = True,
-    frontend_options: Mapping[str, Any] | None = None,
+    frontend_options: "FrontendOptions | Mapping[str, Any] | None" = None,
     vo_options: "VoOptions | Mapping[str, Any] | None" = None,
     min_inliers: int = MIN_INLIERS,
     workers: int | None = None,
@@ -187,7 +188,8 @@ def visual_measurements(
         num_frames: N, the pairs (k, k+1) for k < N - 1.
         seed: RANSAC keys: `jax.random.key(seed)` split into one key per pair.
         progress: tqdm bar.
-        frontend_options: keyword arguments of `vision.Frontend`.
+        frontend_options: the `vision.FrontendOptions`, or a mapping of its fields; None: the
+            defaults.
         vo_options: the back-end's `stereo_vo.VoOptions` (threshold, priors, ...), or a mapping
             of its fields; None: the defaults.
         min_inliers: fewer BA inliers than this and the pair is not measured (`MIN_INLIERS`).
@@ -204,8 +206,8 @@ def visual_measurements(
         raise ValueError(f"{cfg.name} is a composition: measure each of its parts")
     reference = cfg.reference_camera(seq)
     t0 = time.perf_counter()
-    fe, outs = _frontend_outputs(seq, cfg.frontend, num_frames, dict(frontend_options or {}),
-                                 workers, progress)  # fmt: skip
+    fe_options = FrontendOptions.of(frontend_options)
+    fe, outs = _frontend_outputs(seq, cfg.frontend, num_frames, fe_options, workers, progress)
     t1 = time.perf_counter()
     stack = {f: np.stack([np.asarray(getattr(o, f)) for o in outs])
              for f in ("points", "pixels", "pixels_right", "mask", "mask_right")}  # fmt: skip

@@ -5,6 +5,8 @@ What each configuration outputs is described in the module note of `msjax.vision
 which re-exports these names; "module note" below means that one.
 """
 
+import dataclasses
+from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import cv2
@@ -29,6 +31,105 @@ class FrontendStatus(Status):
     tracking_failed = Code(3, "No triangulated point was tracked into frame k+1.")
     blank_image = Code(4, "An image at k or k+1 is blank (saturated, dropped or uniform).")
     no_cross_modal_matches = Code(5, "No point was linked across the visible and thermal pairs.")
+
+
+@dataclasses.dataclass(frozen=True)
+class FrontendOptions:
+    """The options of a `Frontend`, validated (frozen, hashable).
+
+    Attributes:
+        capacity: N, corners per image and rows of the output.
+        grid, quality, min_distance: `features.detect` options.
+        thermal_quality: GFTT quality level for thermal images. Weak thermal corners sit
+            on sensor noise and fixed pattern, which track as static points and bias the
+            motion. Thermal EKF ATE (m, 4 s) on traj1/2/3-none-empty and
+            traj1-thermal-objects: 0.013 / 0.153 / 0.067 / 0.035 at 0.001 without
+            destriping, 0.011 / 0.009 / 0.015 / 0.027 at 0.02 with it.
+        band, ratio: `stereo.match` options.
+        window, levels, fb_threshold: `tracking.track` options.
+        min_depth, max_depth: `stereo.triangulate` limits, metres.
+        thermal_method: `thermal.normalize` method.
+        link_radius: `link_fourway`'s disparity search radius, pixels.
+        ncc_window, ncc_score: `stereo.match_ncc` window and least |NCC| of cross-modal
+            matches ("multispectral" pair and the "fourway" link).
+        destripe: remove column fixed-pattern noise from thermal images before
+            normalising them (`thermal.destripe`).
+        stereo_matcher: how a same-band pair is matched: "descriptor" (the thesis's:
+            corners detected in both images, 128-d descriptors matched in the epipolar
+            band, then refined by KLT) or "ncc" (each left corner correlated along its row
+            of the right image, `stereo.match_ncc` with `stereo_window` and `ncc_score`).
+            On the real KITTI clip the descriptor matcher pairs a third of the left
+            corners (corners detected independently in two real images rarely coincide)
+            and its KLT refinement underestimates small disparities by ~1 % (a 21- or
+            11-pixel window straddles depth edges); "ncc" pairs about half, within 0.3 %
+            of StereoSGBM's disparity (README, "Real images").
+        stereo_window: odd window width of the "ncc" stereo matcher, pixels.
+        track_right: also track the right image's points into frame k+1 for stereo BA
+            (`pixels_right`); False: `mask_right` is all False and BA uses the left
+            pixels at k+1 only (the depth then comes from frame k's stereo alone, whose
+            uncertainty `stereo_vo.estimate_motion(disparity_sigma=...)` can weigh).
+    """
+
+    capacity: int = 300
+    grid: tuple[int, int] = (8, 6)
+    quality: float = 0.01
+    thermal_quality: float = 0.02
+    min_distance: float = 8.0
+    band: float = 1.5
+    ratio: float = 0.8
+    window: int = 21
+    levels: int = 3
+    fb_threshold: float = 1.0
+    min_depth: float = 0.1
+    max_depth: float = 50.0
+    thermal_method: str = "agc"
+    link_radius: float = 4.0
+    ncc_window: int = 15
+    ncc_score: float = 0.7
+    destripe: bool = True
+    stereo_matcher: str = "descriptor"
+    stereo_window: int = 7
+    track_right: bool = True
+
+    def __post_init__(self) -> None:
+        # The normalisations `Frontend` applied to its keyword arguments.
+        for name, kind in (("capacity", int), ("ncc_window", int), ("stereo_window", int),
+                           ("ncc_score", float), ("destripe", bool), ("track_right", bool)):
+            object.__setattr__(self, name, kind(getattr(self, name)))
+        object.__setattr__(self, "grid", tuple(self.grid))
+        if self.capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {self.capacity}")
+        if self.stereo_matcher not in ("descriptor", "ncc"):
+            raise ValueError(
+                f"stereo_matcher must be 'descriptor' or 'ncc', got {self.stereo_matcher!r}"
+            )
+        if self.thermal_method not in ("agc", "clahe"):
+            raise ValueError(
+                f"thermal_method must be 'agc' or 'clahe', got {self.thermal_method!r}"
+            )
+        if not 0 < self.min_depth < self.max_depth:
+            raise ValueError(
+                f"need 0 < min_depth < max_depth, got {self.min_depth} and {self.max_depth}"
+            )
+
+    @classmethod
+    def of(cls, options: "FrontendOptions | Mapping[str, Any] | None") -> "FrontendOptions":
+        """`options` itself, the defaults for None, or the options of a mapping of fields."""
+        if options is None:
+            return cls()
+        if isinstance(options, FrontendOptions):
+            return options
+        unknown = sorted(set(options) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"unknown front-end option(s) {', '.join(unknown)}")
+        return cls(**options)
+
+    def replace(self, **changes: Any) -> "FrontendOptions":
+        """A copy with `changes` (validated; unknown names raise `ValueError`)."""
+        unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(self)})
+        if unknown:
+            raise ValueError(f"unknown front-end option(s) {', '.join(unknown)}")
+        return dataclasses.replace(self, **changes)
 
 
 class FrontendOutput(NamedTuple):
@@ -160,64 +261,18 @@ class Frontend:
         self,
         sequence: Sequence,
         config: str,
-        *,
-        capacity: int = 300,
-        grid: tuple[int, int] = (8, 6),
-        quality: float = 0.01,
-        thermal_quality: float = 0.02,
-        min_distance: float = 8.0,
-        band: float = 1.5,
-        ratio: float = 0.8,
-        window: int = 21,
-        levels: int = 3,
-        fb_threshold: float = 1.0,
-        min_depth: float = 0.1,
-        max_depth: float = 50.0,
-        thermal_method: str = "agc",
-        link_radius: float = 4.0,
-        ncc_window: int = 15,
-        ncc_score: float = 0.7,
-        destripe: bool = True,
-        stereo_matcher: str = "descriptor",
-        stereo_window: int = 7,
-        track_right: bool = True,
+        options: "FrontendOptions | None" = None,
+        **overrides: Any,
     ):
         """Build rectification maps and options.
 
         Args:
             sequence: with the stereo pairs the configuration needs ("visible", "thermal",
                 "multispectral"; "fourway" needs "visible" and "thermal").
-            config: one of `CONFIGS`.
-            capacity: N, corners per image and rows of the output.
-            grid, quality, min_distance: `features.detect` options.
-            thermal_quality: GFTT quality level for thermal images. Weak thermal corners sit
-                on sensor noise and fixed pattern, which track as static points and bias the
-                motion. Thermal EKF ATE (m, 4 s) on traj1/2/3-none-empty and
-                traj1-thermal-objects: 0.013 / 0.153 / 0.067 / 0.035 at 0.001 without
-                destriping, 0.011 / 0.009 / 0.015 / 0.027 at 0.02 with it.
-            band, ratio: `stereo.match` options.
-            window, levels, fb_threshold: `tracking.track` options.
-            min_depth, max_depth: `stereo.triangulate` limits, metres.
-            thermal_method: `thermal.normalize` method.
-            link_radius: `link_fourway`'s disparity search radius, pixels.
-            ncc_window, ncc_score: `stereo.match_ncc` window and least |NCC| of cross-modal
-                matches ("multispectral" pair and the "fourway" link).
-            destripe: remove column fixed-pattern noise from thermal images before
-                normalising them (`thermal.destripe`).
-            stereo_matcher: how a same-band pair is matched: "descriptor" (the thesis's:
-                corners detected in both images, 128-d descriptors matched in the epipolar
-                band, then refined by KLT) or "ncc" (each left corner correlated along its row
-                of the right image, `stereo.match_ncc` with `stereo_window` and `ncc_score`).
-                On the real KITTI clip the descriptor matcher pairs a third of the left
-                corners (corners detected independently in two real images rarely coincide)
-                and its KLT refinement underestimates small disparities by ~1 % (a 21- or
-                11-pixel window straddles depth edges); "ncc" pairs about half, within 0.3 %
-                of StereoSGBM's disparity (README, "Real images").
-            stereo_window: odd window width of the "ncc" stereo matcher, pixels.
-            track_right: also track the right image's points into frame k+1 for stereo BA
-                (`pixels_right`); False: `mask_right` is all False and BA uses the left
-                pixels at k+1 only (the depth then comes from frame k's stereo alone, whose
-                uncertainty `stereo_vo.estimate_motion(disparity_sigma=...)` can weigh).
+            config: one of `CONFIGS` (the front-end mode of a `msjax.vio.configs` entry).
+            options: the `FrontendOptions` (None: the defaults).
+            **overrides: fields of `FrontendOptions` replacing those of `options`
+                (`Frontend(seq, "visible", capacity=500)`).
         """
         if not isinstance(sequence, Sequence):
             raise ValueError(
@@ -235,28 +290,16 @@ class Frontend:
                     f"config {config!r} needs stereo pair {pair!r}; sequence {sequence.name!r} "
                     f"has {sorted(sequence.stereo_pairs)}"
                 )
-        if capacity < 1:
-            raise ValueError(f"capacity must be >= 1, got {capacity}")
-        if stereo_matcher not in ("descriptor", "ncc"):
-            raise ValueError(
-                f"stereo_matcher must be 'descriptor' or 'ncc', got {stereo_matcher!r}"
-            )
-        if thermal_method not in ("agc", "clahe"):
-            raise ValueError(f"thermal_method must be 'agc' or 'clahe', got {thermal_method!r}")
+        opts = FrontendOptions.of(options)
+        if overrides:
+            opts = opts.replace(**overrides)
+        self.options = opts
         self.config = config
-        self.capacity = int(capacity)
+        self.capacity = opts.capacity
         self.sequence = sequence
-        self._opt: dict[str, Any] = dict(
-            capacity=self.capacity, grid=tuple(grid), quality=quality,
-            thermal_quality=thermal_quality, min_distance=min_distance,
-            band=band, ratio=ratio, window=window, levels=levels, fb_threshold=fb_threshold,
-            min_depth=min_depth, max_depth=max_depth, thermal_method=thermal_method,
-            ncc_window=int(ncc_window), ncc_score=float(ncc_score), destripe=bool(destripe),
-            stereo_matcher=stereo_matcher, stereo_window=int(stereo_window),
-            track_right=bool(track_right),
-        )  # fmt: skip
+        self._opt: dict[str, Any] = dataclasses.asdict(opts)
         self._link: dict[str, Any] = dict(
-            link_radius=link_radius, window=int(ncc_window), min_score=ncc_score
+            link_radius=opts.link_radius, window=opts.ncc_window, min_score=opts.ncc_score
         )
         main = "visible" if config == "fourway" else config
         left, right = sequence.stereo_pairs[main]

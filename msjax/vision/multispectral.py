@@ -53,13 +53,20 @@ from msjax.vision.cross_modal import (
     link_fourway,
     match_cross_modal,
 )
-from msjax.vision.frontend import CONFIGS, Frontend, FrontendOutput, FrontendStatus
+from msjax.vision.frontend import (
+    CONFIGS,
+    Frontend,
+    FrontendOptions,
+    FrontendOutput,
+    FrontendStatus,
+)
 
 __all__ = [
     "CONFIGS",
     "CrossModalMatches",
     "FourWayLinks",
     "Frontend",
+    "FrontendOptions",
     "FrontendOutput",
     "FrontendStatus",
     "link_fourway",

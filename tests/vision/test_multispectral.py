@@ -6,7 +6,7 @@ import pytest
 from msjax.data import synthetic, tno
 from msjax.vision import features as ft
 from msjax.vision import multispectral as ms
-from msjax.vision.multispectral import CONFIGS, Frontend, FrontendStatus
+from msjax.vision.multispectral import CONFIGS, Frontend, FrontendOptions, FrontendStatus
 from tests.vision import plane_sequence, replace_images
 
 DEPTH = 3.0
@@ -214,3 +214,18 @@ def test_threaded_frontend_equals_sequential(plane, config):
             np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
     with pytest.raises(ValueError, match="workers"):
         vo_runner._frontend_outputs(plane, config, n, {}, 0, False)
+
+
+def test_frontend_options_are_validated_and_override():
+    opts = FrontendOptions.of({"capacity": 500, "grid": [16, 5]})
+    assert opts.grid == (16, 5) and hash(opts) == hash(FrontendOptions(capacity=500, grid=(16, 5)))
+    assert opts.replace(levels=4).levels == 4 and opts.levels == 3
+    for bad, match in (
+        ({"capacity": 0}, "capacity must be >= 1"),
+        ({"stereo_matcher": "sgbm"}, "stereo_matcher must be"),
+        ({"thermal_method": "hist"}, "thermal_method must be"),
+        ({"min_depth": 60.0}, "min_depth < max_depth"),
+        ({"capcity": 3}, "unknown front-end option"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            FrontendOptions.of(bad)
