@@ -43,6 +43,7 @@ FLOORS: dict[str, int] = {
     "msjax.studies": 6,
     "msjax.nets.data": 6,  # network training data (imports msjax.data, vision and vio)
     "msjax.nets.train": 6,  # the training loop (imports nets.data)
+    "msjax.nets.recipes": 6,  # the model modules' fit recipes (import nets.train)
     "msjax.nets.registry": 6,  # the training recipes (imports nets.data and nets.train)
     "msjax.eval.plots": 6,  # plots sit at the top with the reports
     "msjax.cli": 7,
@@ -65,15 +66,6 @@ FLOOR_NAMES = {
 # Keep one line of reason per entry; remove an entry when its import is fixed.
 KNOWN_VIOLATIONS: dict[tuple[str, str, str], str] = {
     # --- upward imports ---
-    ("msjax/nets/abstraction.py", "msjax.nets.train", "train"): (
-        "lazy import of the training loop for fit (2 -> 6); the fit recipe belongs in training code"
-    ),
-    ("msjax/nets/deepvio.py", "msjax.nets.train", "train"): (
-        "lazy import of the training loop for fit_staged (2 -> 6); move fit_staged to training code"
-    ),
-    ("msjax/nets/fusion.py", "msjax.nets.train", "train"): (
-        "lazy imports of the training loop for the fit recipes (2 -> 6); move them to training code"
-    ),
     # --- private names ---
 }
 

@@ -9,7 +9,9 @@ triples in its `MODELS` dict, the trainer's contract):
   Table 5), `autoencoder` (5.1, Table 6), `fusion` (FuseNet, 5.2-5.3), `fusion_pose`
   (VoNet, LatentNet, ConvNet on FuseNet, Tables 7-9); the networks of `deepvio` and
   `abstraction` live in `deepvio_model` and `abstraction_model` (re-exported by both);
-- `train` (`fit`), `registry` (the nine `msjax train` models, their stages and recipes),
+- `train` (`fit`), `recipes` (the fit recipes of the model modules: DeepVIO's staged training,
+  the abstraction model's error elimination, FuseNet's pretraining and latent-space flow),
+  `registry` (the nine `msjax train` models, their stages and recipes),
   `checkpoint` (checked `tree_serialise_leaves` files), `command` (the `msjax train`
   sub-command).
 
@@ -29,20 +31,22 @@ from msjax.nets import (
     fusion_pose,
     layers,
     losses,
+    recipes,
     registry,
     train,
 )
-from msjax.nets.abstraction import AbstractionNet, PoseModel, eliminate_errors
+from msjax.nets.abstraction import AbstractionNet, PoseModel
 from msjax.nets.autoencoder import Autoencoder, Odometry, to_odometry
 from msjax.nets.checkpoint import Checkpoint
 from msjax.nets.data import tno_pairs
-from msjax.nets.deepvio import DeepVIO, fit_staged
+from msjax.nets.deepvio import DeepVIO
 from msjax.nets.flow import FlowNetS
 from msjax.nets.fusion import FuseNet, product_of_gaussians
 from msjax.nets.fusion_pose import ConvNet, LatentNet, VoNet
 from msjax.nets.layers import MLP, ConvBlock, DeconvBlock, LSTMStack, count_params
 from msjax.nets.losses import balanced_bce, endpoint_error, gaussian_kl, pose_loss, ssim
 from msjax.nets.pairs import Pairs
+from msjax.nets.recipes import eliminate_errors, fit_staged
 from msjax.nets.registry import REGISTRY, Recipe
 from msjax.nets.train import TrainResult, TrainStatus, fit
 
@@ -86,6 +90,7 @@ __all__ = [
     "losses",
     "pose_loss",
     "product_of_gaussians",
+    "recipes",
     "registry",
     "ssim",
     "tno_pairs",

@@ -10,8 +10,8 @@ The framework (thesis 4.2.2) compartmentalises odometry into
    IMU LSTM stack, and the dense head of Table 5 maps that vector to the pose
    `[t (m), so3.log (rad)]` of body k+1 in body k, trained with eq. 55, λ = 20;
 3. ERROR ELIMINATION: every weight frozen except branch B, whose input becomes thermal; B is
-   retrained by the pose loss alone (`eliminate_errors`), so it learns to produce from thermal
-   images the abstraction the frozen head expects from visible ones.
+   retrained by the pose loss alone (`msjax.nets.recipes.eliminate_errors`), so it learns to
+   produce from thermal images the abstraction the frozen head expects from visible ones.
 
 Our reading of Fig. 87 (the thesis gives no layer table for the abstraction network, "the basic
 abstraction model is not the subject of this work"):
@@ -51,13 +51,15 @@ A on visible frame k), `loss_pose` (stage 2, pose loss with A on both visible st
 abstraction maps pass a stop-gradient, so only the LSTM and the head learn), `loss`
 = their sum (the trainer's `MODELS["abstraction"]`: stages 1 and 2 in one run, each part
 trained by its own objective), `loss_thermal` (stage 3: B on thermal, all gradients; train it
-with `train.fit(filter_spec=trainable(model, "thermal"))`, as `eliminate_errors` does).
+with `train.fit(filter_spec=trainable(model, "thermal"))`, as `recipes.eliminate_errors`
+does).
 `evaluate` reports the visible pose metrics and the BCE; `evaluate_thermal` the multispectral
 ones (A on visible, B on thermal; call it on `tie(model)` for the numbers before stage 3).
 `STAGES` maps each stage to its `(loss, evaluate)`, `trainable(model, stage)` to its filter.
 
 The networks, `make` and `trainable` live in `abstraction_model` (re-exported here); this module
-holds the losses, the evaluation and the error elimination.
+holds the losses and the evaluation; the fit recipe of stage 3 (`eliminate_errors`) is in
+`msjax.nets.recipes`, on the training floor.
 """
 
 from collections.abc import Callable
@@ -66,7 +68,6 @@ from typing import Any, Literal
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import optax
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from msjax.nets import layers, losses
@@ -187,7 +188,7 @@ def loss_thermal(model: PoseModel, state: eqx.nn.State, batch: Pairs, *,
                  key: PRNGKeyArray) -> LossOut:  # fmt: skip
     """Stage 3: pose loss with branch B on THERMAL frames, gradients into everything.
 
-    Freeze all but branch B with `trainable(model, "thermal")` (`eliminate_errors`).
+    Freeze all but branch B with `trainable(model, "thermal")` (`recipes.eliminate_errors`).
     """
     pred, state = _predict(model, state, batch, thermal=True, key=key, inference=False,
                            detach=False)  # fmt: skip
@@ -221,51 +222,9 @@ def evaluate_thermal(model: PoseModel, state: eqx.nn.State, batch: Pairs) -> dic
     return _evaluate(model, state, batch, True)
 
 
-def eliminate_errors(
-    model: PoseModel,
-    state: eqx.nn.State,
-    train: Pairs,
-    *,
-    steps: int,
-    key: PRNGKeyArray,
-    learning_rate: float = 1e-3,
-    batch_size: int = 8,
-    valid: Pairs | None = None,
-    progress: bool = False,
-    tie_branches: bool = True,
-) -> Any:
-    """Stage 3: retrain branch B on thermal input by the pose loss alone; all else frozen.
-
-    `tie(model)` (B := A), then `train.fit(loss_thermal, filter_spec=trainable(model,
-    "thermal"))` with Adam: the frozen leaves (branch A, LSTM, head) enter the compiled step
-    as a separate argument and come back bit-identical.
-
-    Args:
-        model, state: a pose model trained on visible (stages 1-2); pass `tie_branches=False` to
-            continue from a branch B of an earlier stage-3 run.
-        train: pairs with thermal images; steps, key, learning_rate, batch_size: the run.
-        valid: optional held-out pairs, validated with `evaluate_thermal`.
-        progress: show a progress bar.
-
-    Returns:
-        `msjax.nets.train.TrainResult` (its `model` is the retrained one).
-    """
-    from msjax.nets import train as trainer  # train imports data only; no cycle, but lazy
-
-    if tie_branches:
-        model = tie(model)
-    return trainer.fit(
-        model, state, loss_thermal, train, steps=steps, optimizer=optax.adam(learning_rate),
-        batch_size=batch_size, key=key, valid=valid,
-        evaluate_fn=None if valid is None else evaluate_thermal,
-        filter_spec=trainable(model, "thermal"), progress=progress, name="abstraction",
-        config=model.config, description="eliminate errors",
-    )  # fmt: skip
-
-
 _Triple = tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]]
 MODELS: dict[str, _Triple] = {"abstraction": (make, loss, evaluate)}
-"""Trainer registry (DESIGN.md §11): stages 1-2 jointly; stage 3 is `eliminate_errors`."""
+"""Trainer registry (DESIGN.md §11): stages 1-2 jointly; stage 3 is `recipes.eliminate_errors`."""
 
 STAGES: dict[str, tuple[Callable[..., Any], Callable[..., Any]]] = {
     "abstraction": (loss_abstraction, evaluate),
@@ -288,7 +247,6 @@ __all__ = [
     "Stage",
     "Target",
     "adaptive_average",
-    "eliminate_errors",
     "evaluate",
     "evaluate_thermal",
     "loss",

@@ -25,20 +25,22 @@ Data flow of one frame pair (k, k+1), every stage a frozen `equinox.Module` on u
    centiradians) to the pose `[t (m), so3.log (rad)]` of body k+1 in body k.
 
 Staged training (thesis 4.1.3): stage 1 trains the two flow networks on the synthetic
-ground-truth flow (`loss_flow_stage`, multi-scale EPE, `pretrain_flow`); stage 2 (`loss`, the
-model's `MODELS["deepvio"]` loss) trains motion removal, super-resolution, IMU encoder and head
-jointly on the pose loss with lambda = 2, with the flow networks FROZEN (not a lower learning
-rate): their outputs pass through `lax.stop_gradient`, their batch norm runs in inference mode,
-and `joint_filter_spec` excludes their leaves from the optimiser so they stay bit-identical.
-`optimizer` is the stage-2 optimiser: gradient clipping to global norm 1 ("when the gradient
-exceeded unity"), Adam with a learning rate decaying tenfold over the run (the thesis lowers
-0.01 to 0.001 for its unnamed optimiser; with Adam we start at 1e-3). `fit_staged` runs both.
+ground-truth flow (`loss_flow_stage`, multi-scale EPE, `flow_filter_spec`); stage 2 (`loss`,
+the model's `MODELS["deepvio"]` loss) trains motion removal, super-resolution, IMU encoder and
+head jointly on the pose loss with lambda = 2, with the flow networks FROZEN (not a lower
+learning rate): their outputs pass through `lax.stop_gradient`, their batch norm runs in
+inference mode, and `joint_filter_spec` excludes their leaves from the optimiser so they stay
+bit-identical. `optimizer` is the stage-2 optimiser: gradient clipping to global norm 1 ("when
+the gradient exceeded unity"), Adam with a learning rate decaying tenfold over the run (the
+thesis lowers 0.01 to 0.001 for its unnamed optimiser; with Adam we start at 1e-3). The fit
+recipes, on the training floor, are in `msjax.nets.recipes`: `pretrain_flow` (stage 1),
+`fit_joint` (stage 2) and `fit_staged` (both).
 
 `small` keeps the topology: flow nets of `flow.make("small")`, Table 3 channels / 32, a
 `(1, 10, 12)` coarse image (dense 120), SRCNN widths 16 / 8, LSTM hidden 32, Table 4 widths / 40.
 
 The network and `make` live in `deepvio_model` (re-exported here); this module holds the losses,
-the evaluation and the staged training.
+the evaluation, the filter specs and the optimiser of the staged training.
 """
 
 from typing import Any
@@ -199,131 +201,13 @@ def optimizer(
     return optax.chain(optax.clip_by_global_norm(clip), optax.adam(schedule))
 
 
-def _fit_stage(
-    model: DeepVIO,
-    state: eqx.nn.State,
-    train: Pairs,
-    loss_fn: Any,
-    optim: optax.GradientTransformation,
-    filter_spec: Any,
-    description: str,
-    *,
-    steps: int,
-    key: PRNGKeyArray,
-    batch_size: int,
-    progress: bool,
-    fit_kwargs: dict[str, Any],
-):
-    """One stage's `msjax.nets.train.fit`: its loss, optimiser, trained leaves and description."""
-    from msjax.nets import train as trainer
-
-    return trainer.fit(
-        model,
-        state,
-        loss_fn,
-        train,
-        steps=steps,
-        optimizer=optim,
-        batch_size=batch_size,
-        key=key,
-        filter_spec=filter_spec,
-        progress=progress,
-        description=description,
-        **fit_kwargs,
-    )
-
-
-def pretrain_flow(
-    model: DeepVIO,
-    state: eqx.nn.State,
-    train: Pairs,
-    *,
-    steps: int,
-    key: PRNGKeyArray,
-    learning_rate: float = 1e-3,
-    batch_size: int = 8,
-    progress: bool = False,
-    **fit_kwargs,
-):
-    """Stage 1: train both flow networks on EPE, everything else frozen; a `train.TrainResult`.
-
-    `fit_kwargs` go to `msjax.nets.train.fit` (e.g. `valid=`, `evaluate_fn=evaluate_flow_stage`,
-    `checkpoint=`).
-    """
-    return _fit_stage(model, state, train, loss_flow_stage, optax.adam(learning_rate),
-                      flow_filter_spec(model), "deepvio flow", steps=steps, key=key,
-                      batch_size=batch_size, progress=progress, fit_kwargs=fit_kwargs)  # fmt: skip
-
-
-def fit_joint(
-    model: DeepVIO,
-    state: eqx.nn.State,
-    train: Pairs,
-    *,
-    steps: int,
-    key: PRNGKeyArray,
-    learning_rate: float = 1e-3,
-    batch_size: int = 8,
-    progress: bool = False,
-    **fit_kwargs,
-):
-    """Stage 2: train everything but the flow networks on the pose loss; a `train.TrainResult`.
-
-    Uses `loss`, `optimizer(steps, learning_rate=...)` and `joint_filter_spec`; `fit_kwargs` go
-    to `msjax.nets.train.fit` (e.g. `valid=`, `evaluate_fn=evaluate`).
-    """
-    return _fit_stage(model, state, train, loss, optimizer(steps, learning_rate=learning_rate),
-                      joint_filter_spec(model), "deepvio joint", steps=steps, key=key,
-                      batch_size=batch_size, progress=progress, fit_kwargs=fit_kwargs)  # fmt: skip
-
-
-def fit_staged(
-    model: DeepVIO,
-    state: eqx.nn.State,
-    train: Pairs,
-    *,
-    flow_steps: int,
-    joint_steps: int,
-    key: PRNGKeyArray,
-    batch_size: int = 8,
-    valid: Pairs | None = None,
-    progress: bool = False,
-):
-    """Both stages of thesis 4.1.3 in order; returns `(stage1, stage2)` `TrainResult`s."""
-    k1, k2 = jax.random.split(key)
-    extra1: dict[str, Any] = (
-        {} if valid is None else {"valid": valid, "evaluate_fn": evaluate_flow_stage}
-    )
-    extra2: dict[str, Any] = {} if valid is None else {"valid": valid, "evaluate_fn": evaluate}
-    first = pretrain_flow(
-        model,
-        state,
-        train,
-        steps=flow_steps,
-        key=k1,
-        batch_size=batch_size,
-        progress=progress,
-        **extra1,
-    )
-    second = fit_joint(
-        first.model,
-        first.state,
-        train,
-        steps=joint_steps,
-        key=k2,
-        batch_size=batch_size,
-        progress=progress,
-        **extra2,
-    )
-    return first, second
-
-
 make_deepvio = make
 loss_deepvio = loss
 evaluate_deepvio = evaluate
 
 MODELS = {"deepvio": (make, loss, evaluate)}
-"""Trainer registry: stage 2 (the pose model). Stage 1: `loss_flow_stage` / `pretrain_flow`."""
+"""Trainer registry: stage 2 (the pose model). Stage 1: `loss_flow_stage` (its fit recipe is
+`msjax.nets.recipes.pretrain_flow`)."""
 
 __all__ = [
     "DROPOUT",
@@ -345,8 +229,6 @@ __all__ = [
     "evaluate",
     "evaluate_deepvio",
     "evaluate_flow_stage",
-    "fit_joint",
-    "fit_staged",
     "flow_filter_spec",
     "joint_filter_spec",
     "loss",
@@ -356,5 +238,4 @@ __all__ = [
     "make_deepvio",
     "optimizer",
     "predict",
-    "pretrain_flow",
 ]

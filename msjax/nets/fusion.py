@@ -22,16 +22,17 @@ FuseNet frozen inside) are in `fusion_pose`. The faithful input is 320 x 384 (he
 the size that Table 7's flatten of 7680 = 256 x 5 x 6 implies (`fusion_pose` docstring).
 
 Latent-space flow (thesis 5.3): `fused_pairs` replaces the visible images of a `Pairs` batch
-by the frozen FuseNet's fused images, and `finetune_flow` trains H1's flow network on them
-against the visible camera's ground-truth flow (the fused image lives on the visible image
-plane; the thesis likewise mapped visible flow onto the fused images).
+by the frozen FuseNet's fused images, and `msjax.nets.recipes.finetune_flow` trains H1's flow
+network on them against the visible camera's ground-truth flow (the fused image lives on the
+visible image plane; the thesis likewise mapped visible flow onto the fused images).
 
 `small` configuration: channels / 8 (8, 16, 32; latent 32), 96 x 72 (width x height) inputs,
 the data module's default.
 
 FuseNet follows the trainer contract (DESIGN.md §11): `make_fusenet`, `loss_fusenet`,
 `evaluate_fusenet` and `MODELS["fusenet"]`. Its input (unbatched) is `(2, h, w)` =
-[visible, thermal] of one frame.
+[visible, thermal] of one frame. Its fit recipes (`pretrain_fusenet`, `finetune_flow`) are in
+`msjax.nets.recipes`, on the training floor.
 """
 
 from collections.abc import Callable
@@ -40,7 +41,6 @@ from typing import Any, Literal, NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import optax
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from msjax.nets import layers, losses
@@ -372,36 +372,7 @@ MODELS: dict[str, tuple[Callable[..., Any], Callable[..., Any], Callable[..., An
 the pose nets on FuseNet are in `fusion_pose.MODELS`."""
 
 
-# --------------------------------------------------------------------------- training helpers
-
-
-def pretrain_fusenet(
-    train: Pairs,
-    config: str = "small",
-    *,
-    steps: int,
-    key: PRNGKeyArray,
-    learning_rate: float = 3e-3,
-    batch_size: int = 8,
-    progress: bool = False,
-    **overrides: Any,
-) -> tuple[FuseNet, eqx.nn.State]:
-    """Make and train a FuseNet on `train` with Adam (`train.fit`), for the pose nets.
-
-    Args:
-        train: pairs (the first frame of each is used); config: "small" / "faithful".
-        steps: optimiser steps; key: init and data key; learning_rate: Adam step size.
-        batch_size: pairs per step; progress: show a progress bar.
-        overrides: passed to `make_fusenet` (resolution, channels, loss weights).
-    """
-    from msjax.nets import train as training
-
-    k_make, k_fit = jax.random.split(key)
-    model, state = make_fusenet(config, key=k_make, **overrides)
-    res = training.fit(model, state, loss_fusenet, train, steps=steps,
-                       optimizer=optax.adam(learning_rate), batch_size=batch_size, key=k_fit,
-                       progress=progress)  # fmt: skip
-    return res.model, res.state
+# --------------------------------------------------------------------------- latent flow (5.3)
 
 
 def fused_pairs(fusenet: FuseNet, state: eqx.nn.State, batch: Pairs) -> Pairs:
@@ -414,45 +385,3 @@ def fused_pairs(fusenet: FuseNet, state: eqx.nn.State, batch: Pairs) -> Pairs:
     n, _, h, w = vis.shape
     out = fuse(fusenet, state, vis.reshape(2 * n, h, w), thr.reshape(2 * n, h, w))
     return batch._replace(visible=out.image.reshape(n, 2, h, w))
-
-
-def finetune_flow(
-    flow_model: Any,
-    flow_state: eqx.nn.State,
-    fusenet: FuseNet,
-    fusenet_state: eqx.nn.State,
-    train: Pairs,
-    *,
-    steps: int,
-    key: PRNGKeyArray,
-    learning_rate: float = 1e-3,
-    batch_size: int = 8,
-    valid: Pairs | None = None,
-    progress: bool = False,
-):
-    """Fine-tune a flow network on fused images against the visible ground-truth flow (5.3).
-
-    Args:
-        flow_model, flow_state: a (pretrained) `msjax.nets.flow` network with
-            `modality="visible"` and its state.
-        fusenet, fusenet_state: the frozen FuseNet that produces the fused images.
-        train: pairs to fine-tune on; valid: optional held-out pairs (flow's `evaluate`).
-        steps, key, learning_rate, batch_size, progress: as `train.fit` (Adam).
-
-    Returns:
-        The `train.TrainResult` of the fine-tuning (fused images are computed once up front).
-    """
-    from msjax.nets import flow
-    from msjax.nets import train as training
-
-    if getattr(flow_model, "modality", None) != "visible":
-        raise ValueError("flow_model must read the visible fields (flow.make(modality='visible')): "
-                         "fused images replace the visible images")  # fmt: skip
-    fuse_jit = eqx.filter_jit(fused_pairs)
-    train_f = fuse_jit(fusenet, fusenet_state, train)
-    valid_f = None if valid is None else fuse_jit(fusenet, fusenet_state, valid)
-    return training.fit(
-        flow_model, flow_state, flow.loss, train_f, steps=steps,
-        optimizer=optax.adam(learning_rate), batch_size=batch_size, key=key, valid=valid_f,
-        evaluate_fn=None if valid is None else flow.evaluate, progress=progress,
-    )  # fmt: skip

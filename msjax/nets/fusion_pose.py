@@ -6,7 +6,7 @@ state untouched) and its outputs pass through `lax.stop_gradient`, so the pose l
 gradient with respect to every FuseNet leaf is exactly zero; `trainable(model)` is the
 `eqx.filter` spec that excludes it (for `train.fit(filter_spec=...)`), which makes it
 bit-identical after training. `make_vonet` etc. take a pretrained FuseNet as
-`fusenet=..., fusenet_state=...` (e.g. from `fusion.pretrain_fusenet` or a checkpoint);
+`fusenet=..., fusenet_state=...` (e.g. from `recipes.pretrain_fusenet` or a checkpoint);
 without it they build a fresh, untrained one (the trainer's default: pose nets then see random
 fusions).
 - VoNet (Table 7): the fused images of frames k and k+1 as 2 channels; convolutions 5/3/3,

@@ -9,7 +9,7 @@ import pytest
 
 from msjax.geometry import so3
 from msjax.nets import abstraction as ab
-from msjax.nets import data, layers, losses, train
+from msjax.nets import data, layers, losses, recipes, train
 
 NAME = "traj1-none-empty"
 # Tests run the small configuration at half its resolution (the cached 96x72 pairs averaged
@@ -122,7 +122,8 @@ def test_staged_training_and_error_elimination(small_pairs, key):
     before = ab.tie(r.model)
     # Validated on its own training pairs: the objective stage 3 minimises (held-out
     # sequences are the slow test's study).
-    r3 = ab.eliminate_errors(r.model, r.state, tr, steps=30, key=jax.random.key(2), valid=tr)
+    r3 = recipes.eliminate_errors(r.model, r.state, tr, steps=30, key=jax.random.key(2),
+                                  valid=tr)  # fmt: skip
     after = r3.model
     for name in ("branch_a", "imu", "head"):
         pairs = zip(_leaves(getattr(before, name)), _leaves(getattr(after, name)), strict=True)
@@ -162,7 +163,7 @@ def test_error_elimination_on_held_out_sequences(key, capsys):
     model, state = ab.make("small", key=key, resolution=RES)
     r = train.fit(model, state, ab.loss, tr, steps=200, optimizer=optax.adam(3e-3),
                   key=jax.random.key(1), progress=False)  # fmt: skip
-    r3 = ab.eliminate_errors(r.model, r.state, tr, steps=100, key=jax.random.key(2))
+    r3 = recipes.eliminate_errors(r.model, r.state, tr, steps=100, key=jax.random.key(2))
     predict = eqx.filter_jit(ab.predict)
     target = np.asarray(held.pose)
 

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from msjax.nets import data, deepvio, layers
+from msjax.nets import data, deepvio, layers, recipes
 from tests.nets.helpers import flownet_conv as _conv
 from tests.nets.helpers import flownet_faithful_count as _flow_count
 
@@ -139,7 +139,7 @@ def test_stage_2_training_beats_zero_motion_and_freezes_flows(key):
     pairs = data.pairs(["traj1-none-empty"], resolution=(64, 48))
     tr, va = data.split(pairs, 0.8)
     model, state = deepvio.make("small", key=key)
-    result = deepvio.fit_joint(model, state, tr, steps=120, key=jax.random.key(1))
+    result = recipes.fit_joint(model, state, tr, steps=120, key=jax.random.key(1))
     hist = result.history["loss"]
     ev = eqx.filter_jit(deepvio.evaluate)(result.model, result.state, va)
     # Measured (64x48, seed 0, untrained flow nets): loss ~0.1 -> ~0.03, held-out errors

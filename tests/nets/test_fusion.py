@@ -7,7 +7,7 @@ import numpy as np
 import optax
 import pytest
 
-from msjax.nets import data, fusion, layers
+from msjax.nets import data, fusion, layers, recipes
 from tests.nets.helpers import fusenet_count
 
 
@@ -187,8 +187,8 @@ def test_finetune_flow_on_fused_images(synthetic_pairs, pretrained_fusenet):
     assert float(jnp.min(fused.visible)) > 0 and float(jnp.max(fused.visible)) < 1  # sigmoid
     np.testing.assert_array_equal(fused.flow_visible, valid.flow_visible)
     model, state = flow.make(key=jax.random.key(6))
-    res = fusion.finetune_flow(model, state, fusenet, fstate, train_pairs, steps=40,
-                               key=jax.random.key(7), valid=valid)  # fmt: skip
+    res = recipes.finetune_flow(model, state, fusenet, fstate, train_pairs, steps=40,
+                                key=jax.random.key(7), valid=valid)  # fmt: skip
     first, last = res.history["loss"][0], float(np.mean(res.history["loss"][-5:]))
     print("flow on fused images: loss", first, "->", last, "valid epe",
           res.history["valid_epe"][0], "->", res.validation["epe"])  # fmt: skip
@@ -197,5 +197,5 @@ def test_finetune_flow_on_fused_images(synthetic_pairs, pretrained_fusenet):
     assert res.validation["epe"] < res.history["valid_epe"][0]
     thermal_flow = flow.make(key=jax.random.key(6), modality="thermal")[0]
     with pytest.raises(ValueError, match="visible"):
-        fusion.finetune_flow(thermal_flow, state, fusenet, fstate, train_pairs, steps=1,
-                             key=jax.random.key(7))  # fmt: skip
+        recipes.finetune_flow(thermal_flow, state, fusenet, fstate, train_pairs, steps=1,
+                              key=jax.random.key(7))  # fmt: skip
