@@ -58,8 +58,30 @@ def test_slots_masks_and_clones():
     assert not np.any(np.asarray(never.clone_after))
 
 
-def test_scatter_drops_padding_rows_and_is_differentiable():
-    """Rows with step >= n are padding; gradients reach the used rows and no others."""
+def test_scatter_drops_padding_rows_and_passes_gradients_to_used_rows_only():
+    """Rows with step >= n are padding; d(inputs)/d(rows) is the scatter, masked rows get 0."""
+    dt, g, a = np.diff(T), GYRO[:-1], ACCEL[:-1]
+    step = jnp.array([1, 3, 5])  # the last row is padding (n = 5 steps)
+    mask = jnp.array([True, False, True])  # row 1 is masked off
+    z = jnp.arange(9.0).reshape(3, 3)
+    cov = jnp.broadcast_to(1e-4 * jnp.eye(3), (3, 3, 3))
+    w_z = jnp.arange(15.0).reshape(5, 3)  # a weight per step and component
+    w_c = jnp.arange(45.0).reshape(5, 3, 3)
+
+    def weighted(z, z_cov):
+        built = inputs.scatter(dt, g, a, step, z, z_cov, mask)
+        return jnp.sum(built.z * w_z) + jnp.sum(built.z_cov * w_c)
+
+    built = jax.jit(inputs.scatter)(dt, g, a, step, z, cov, mask)
+    assert np.asarray(built.has_measurement).tolist() == [False, True, False, False, False]
+    gz, gc = jax.jit(jax.grad(weighted, argnums=(0, 1)))(z, cov)
+    np.testing.assert_array_equal(gz, np.stack([w_z[1], np.zeros(3), np.zeros(3)]))
+    np.testing.assert_array_equal(gc, np.stack([w_c[1], np.zeros((3, 3)), np.zeros((3, 3))]))
+
+
+@pytest.mark.slow
+def test_the_filter_is_differentiable_through_scatter():
+    """Gradients of the filter's estimate reach the measured rows and not the padding."""
     model = Position()
     dt, g, a = np.diff(T), GYRO[:-1], ACCEL[:-1]
     x0 = eskf.initial_state(
@@ -76,7 +98,7 @@ def test_scatter_drops_padding_rows_and_is_differentiable():
     cov = jnp.broadcast_to(1e-4 * jnp.eye(3), (3, 3, 3))
     built = jax.jit(inputs.scatter)(dt, g, a, step, z, cov)
     assert np.asarray(built.has_measurement).tolist() == [False, True, False, True, False]
-    gz, gr = jax.grad(final_x, argnums=(0, 1))(z, cov)
+    gz, gr = jax.jit(jax.grad(final_x, argnums=(0, 1)))(z, cov)  # one compilation
     assert np.all(np.isfinite(gz)) and np.all(np.isfinite(gr))
     assert abs(float(gz[0, 0])) > 0 and abs(float(gz[1, 0])) > 0
     assert float(jnp.max(jnp.abs(gz[2]))) == 0.0 and float(jnp.max(jnp.abs(gr[2]))) == 0.0
