@@ -14,6 +14,10 @@ traceback only under `--debug` or `MSJAX_DEBUG=1`.
 """
 
 
+import dataclasses
+from collections.abc import Iterable
+
+
 class InputError(ValueError):
     """Bad input at the Python boundary; the message names the input and the problem."""
 
@@ -26,4 +30,12 @@ class OutputError(InputError):
     """An output would overwrite or mix with a file or folder the user owns."""
 
 
-__all__ = ["DataFormatError", "InputError", "OutputError"]
+def check_fields(options_class: type, names: Iterable[str], what: str) -> None:
+    """Raise `InputError` naming the `names` that are no field of the dataclass `options_class`
+    (`what`: e.g. "VO option"), before a constructor's own, less clear, `TypeError`."""
+    unknown = sorted(set(names) - {f.name for f in dataclasses.fields(options_class)})
+    if unknown:
+        raise InputError(f"unknown {what}(s) {', '.join(unknown)}")
+
+
+__all__ = ["DataFormatError", "InputError", "OutputError", "check_fields"]

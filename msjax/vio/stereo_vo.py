@@ -31,7 +31,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 from msjax.ba import motion_only
 from msjax.ba import robust as robust_lib
 from msjax.ba.covariance import INVALID_VARIANCE
-from msjax.errors import InputError
+from msjax.errors import InputError, check_fields
 from msjax.geometry import se3, so3
 from msjax.geometry.camera import PinholeCamera
 from msjax.geometry.ransac import RansacStatus, pnp_ransac
@@ -106,9 +106,7 @@ class VoOptions:
             return cls()
         if isinstance(options, VoOptions):
             return options
-        unknown = sorted(set(options) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise InputError(f"unknown VO option(s) {', '.join(unknown)}")
+        check_fields(cls, options, "VO option")
         return cls(**options)
 
     def replace(self, **changes: Any) -> "VoOptions":

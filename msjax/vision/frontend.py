@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from msjax.data.sequence import Sequence
+from msjax.errors import check_fields
 from msjax.geometry import se3
 from msjax.status import Code, Status
 from msjax.vision import features as ft
@@ -119,16 +120,12 @@ class FrontendOptions:
             return cls()
         if isinstance(options, FrontendOptions):
             return options
-        unknown = sorted(set(options) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ValueError(f"unknown front-end option(s) {', '.join(unknown)}")
+        check_fields(cls, options, "front-end option")
         return cls(**options)
 
     def replace(self, **changes: Any) -> "FrontendOptions":
         """A copy with `changes` (validated; unknown names raise `ValueError`)."""
-        unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(self)})
-        if unknown:
-            raise ValueError(f"unknown front-end option(s) {', '.join(unknown)}")
+        check_fields(type(self), changes, "front-end option")
         return dataclasses.replace(self, **changes)
 
 
