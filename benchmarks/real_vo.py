@@ -104,8 +104,11 @@ def _reference_row(data: pathlib.Path, disparity: str) -> dict | None:
 def _stages(seq, options: vision.FrontendOptions) -> dict:
     """Per-stage counts (median over pairs) and seconds per pair of the preset's front-end."""
     left, right = (seq.cameras[c] for c in seq.stereo_pairs["visible"])
-    fe = vision.Frontend(seq, "visible", options)
-    counts = [fe.process(k).counts for k in range(len(left.images) - 1)]
+    fe = vision.Frontend(seq.rig, "visible", options)
+    counts, second = [], seq.frame(0, fe.cameras)
+    for k in range(len(left.images) - 1):
+        first, second = second, seq.frame(k + 1, fe.cameras)
+        counts.append(fe.process(first, second).counts)
     o = dataclasses.asdict(options)
     fx, b = float(fe.camera.fx), fe.baseline
     times = {"detect": [], "stereo": [], "track_left": [], "track_right": []}

@@ -1,6 +1,6 @@
 """The front-end's triangulated depths against the renderer's ground truth, per configuration.
 
-On a synthetic sequence this runs `vision.Frontend(seq, config)` for the visible, thermal and
+On a synthetic sequence this runs `vision.Frontend(seq.rig, config)` for the visible, thermal and
 multispectral (visible-left + thermal-left) pairs, takes the points each one triangulates on
 every `--stride`-th frame, looks up the rendered ground-truth depth where each point projects
 in its (unrectified) left camera, and prints the median depth ratio (estimate / truth), the
@@ -30,13 +30,13 @@ BANDS = ((0, 10), (10, 20), (20, 40), (40, 1000))
 
 def _config_row(seq, config: str, stride: int) -> dict:
     world = seq.metadata["world"]
-    pair = vision.Frontend(seq, config)._main
-    rect, left = pair.rect, pair.left_stream.name
+    pair = vision.Frontend(seq.rig, config)._main
+    rect, left = pair.rect, pair.left_name
     fx, fy, cx, cy = (float(np.asarray(v)) for v in world.rig[left][1])
     fb = float(rect.camera.fx) * rect.baseline
     ratio, error, disparity = [], [], []
     for k in range(0, len(seq.cameras[left].timestamps) - 1, stride):
-        f = pair.frame(k, features=True)
+        f = pair.frame(seq.frame(k, (left, pair.right_name)), features=True)
         x = f["points"][f["points_mask"]] @ rect.rect_from_left  # rectified -> raw left camera
         if len(x) == 0:
             continue

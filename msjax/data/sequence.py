@@ -15,6 +15,7 @@ from typing import NamedTuple
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from msjax.data.calibration import CameraCalibration, Frame, RigCalibration
 from msjax.errors import DataFormatError, InputError
 from msjax.geometry import se3
 from msjax.geometry.camera import PinholeCamera, StereoRig
@@ -74,7 +75,7 @@ class LazyImages:
     def __len__(self) -> int:
         return self._length
 
-    def __getitem__(self, index: int) -> np.ndarray:
+    def __getitem__(self, index: int | np.integer) -> np.ndarray:
         i = int(index)
         if i < 0:
             i += self._length
@@ -170,13 +171,20 @@ class CameraStream:
     distortion: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4))
 
     def __post_init__(self):
-        if self.modality not in ("visible", "thermal"):
-            raise InputError(f"camera {self.name}: modality must be visible or thermal")
+        self.calibration  # noqa: B018 (validates the modality)
         if len(self.images) != len(self.timestamps):
             raise InputError(
                 f"camera {self.name}: {len(self.images)} images but "
                 f"{len(self.timestamps)} timestamps"
             )
+
+    @property
+    def calibration(self) -> CameraCalibration:
+        """The camera's calibration, without its frames."""
+        return CameraCalibration(
+            self.name, self.modality, self.camera, self.resolution, self.body_from_camera,
+            self.distortion,
+        )  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,6 +213,25 @@ class Sequence:
             for cam in (left, right):
                 if cam not in self.cameras:
                     raise InputError(f"stereo pair {pair!r} names unknown camera {cam!r}")
+
+    @property
+    def rig(self) -> RigCalibration:
+        """The calibration of the cameras and their stereo pairs (what the front-end takes)."""
+        cams = {name: stream.calibration for name, stream in self.cameras.items()}
+        return RigCalibration(cams, dict(self.stereo_pairs))
+
+    @property
+    def num_frames(self) -> int:
+        """Frames of the shortest camera stream (0 without cameras)."""
+        return min((len(c.images) for c in self.cameras.values()), default=0)
+
+    def frame(self, k: int, cameras: SequenceOf[str] | None = None) -> Frame:
+        """Frame k of the named cameras (default: all), each image read once."""
+        names = list(self.cameras) if cameras is None else list(cameras)
+        for name in names:
+            if name not in self.cameras:
+                raise InputError(f"sequence {self.name!r} has no camera {name!r}")
+        return Frame(int(k), {name: self.cameras[name].images[k] for name in names})
 
     def stereo_rig(self, pair: str) -> StereoRig:
         """The `StereoRig` of a stereo pair, from the two cameras' extrinsics."""

@@ -1,7 +1,7 @@
 """Visual measurements: stereo VO over a sequence as body-frame `RelativePose` measurements.
 
 The VO half of the pipeline (`msjax.vio.pipeline`, DESIGN.md §7): `visual_measurements` runs
-`msjax.vision.Frontend(seq, config).process(k)` for every frame pair (k, k+1) (a Python loop
+`msjax.vision.Frontend(seq.rig, config).process` on every frame pair (k, k+1) (a Python loop
 with a tqdm bar, on one thread per core), then `stereo_vo.estimate_motion` over the pairs in
 chunks of `BATCH` (`vmap`ped on accelerators, a sequential `lax.map` on CPU). Each camera
 motion `T_c = T_{c_k c_{k+1}}` and its covariance (of δ in `T_c = T̂_c Exp(δ)`) becomes the

@@ -1,6 +1,6 @@
 """The VO of one configuration over a sequence: the front-end and the batched back-end.
 
-`visual_measurements` runs `msjax.vision.Frontend(seq, config).process(k)` for every frame pair
+`visual_measurements` runs `msjax.vision.Frontend(seq.rig, config).process` on every frame pair
 (k, k+1) (a Python loop with a tqdm bar, on one thread per core), then
 `stereo_vo.estimate_motion` over the pairs in chunks of `BATCH` (`vmap`ped on accelerators, a
 sequential `lax.map` on CPU), and turns each camera motion into the body's `RelativePose`
@@ -118,13 +118,13 @@ def _frontend_outputs(
     seq: Sequence, config: str, num_frames: int, options: FrontendOptions, workers: int | None,
     progress: bool,
 ):
-    """`Frontend.process(k)` for k < num_frames - 1, on `workers` threads.
+    """`Frontend.process` of frame pairs (k, k+1) for k < num_frames - 1, on `workers` threads.
 
     The pairs are split into one contiguous block per thread, each with its own `Frontend`
     (whose cache of the previous frame then works within the block; each block recomputes one
     frame). The work is OpenCV and large numpy operations, which release the GIL, so threads
     scale: on the 2-core CI machine two threads run the visible front-end 2.1x and the
-    multispectral one 1.8x faster. `process(k)` depends only on frames k and k+1, so the
+    multispectral one 1.8x faster. A pair's output depends only on frames k and k+1, so the
     outputs equal those of one sequential loop, bit for bit (tested). Returns the first
     block's `Frontend` and the outputs in pair order.
     """
@@ -139,16 +139,20 @@ def _frontend_outputs(
         workers = min(4, os.cpu_count() or 1)
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    fe = vision.Frontend(seq, config, options)
+    rig = seq.rig
+    fe = vision.Frontend(rig, config, options)
     blocks = [b for b in np.array_split(np.arange(pairs), min(workers, max(pairs, 1))) if len(b)]
     bar = tqdm(total=pairs, desc=f"{seq.name} {config}", unit="frame", disable=not progress,
                leave=False)  # fmt: skip
 
     def run(i: int, block: np.ndarray):
-        f = fe if i == 0 else vision.Frontend(seq, config, options)
+        f = fe if i == 0 else vision.Frontend(rig, config, options)
         out = []
+        second = seq.frame(int(block[0]), f.cameras)
         for k in block:
-            out.append(f.process(int(k)))
+            # Each frame is read once: frame k+1 of this pair is frame k of the next.
+            first, second = second, seq.frame(int(k) + 1, f.cameras)
+            out.append(f.process(first, second))
             bar.update(1)
         return out
 

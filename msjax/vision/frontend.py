@@ -12,7 +12,7 @@ from typing import Any, NamedTuple
 import cv2
 import numpy as np
 
-from msjax.data.sequence import Sequence
+from msjax.data.calibration import Frame, RigCalibration
 from msjax.errors import check_fields
 from msjax.geometry import se3
 from msjax.status import Code, Status
@@ -72,7 +72,7 @@ class FrontendOptions:
     """
 
     capacity: int = 300
-    grid: tuple[int, int] = (8, 6)
+    grid: tuple[int, int] | list[int] = (8, 6)  # stored as a tuple
     quality: float = 0.01
     thermal_quality: float = 0.02
     min_distance: float = 8.0
@@ -160,19 +160,19 @@ def _gray(image: np.ndarray) -> np.ndarray:
 
 
 class _Pair:
-    """One rectified stereo pair of the front-end and its per-frame cache."""
+    """One rectified stereo pair of the front-end and its per-frame cache (by `Frame.index`)."""
 
-    def __init__(self, sequence: Sequence, left: str, right: str, polarity: bool, options):
-        self.left_stream = sequence.cameras[left]
-        self.right_stream = sequence.cameras[right]
-        self.rect = stereo.Rectifier(self.left_stream, self.right_stream)
+    def __init__(self, rig: RigCalibration, left: str, right: str, polarity: bool, options):
+        self.left_name, self.right_name = left, right
+        self.left_calib, self.right_calib = rig.cameras[left], rig.cameras[right]
+        self.rect = stereo.Rectifier(self.left_calib, self.right_calib)
         self.polarity = polarity
         self.opt = options
         self.cache: dict[int, dict] = {}
 
-    def _image(self, stream, k: int, side: int) -> tuple[np.ndarray, bool]:
-        img = _gray(stream.images[k])
-        if stream.modality == "thermal" or img.dtype != np.uint8:
+    def _image(self, image: np.ndarray, thermal_camera: bool, side: int) -> tuple[np.ndarray, bool]:
+        img = _gray(image)
+        if thermal_camera or img.dtype != np.uint8:
             if self.opt["destripe"]:
                 img = thermal.destripe(img)
             img = thermal.normalize(img, method=self.opt["thermal_method"])
@@ -180,11 +180,16 @@ class _Pair:
         rect = self.rect.rectify_left(img) if side == 0 else self.rect.rectify_right(img)
         return rect, blank
 
-    def frame(self, k: int, *, features: bool) -> dict:
+    def frame(self, frame: Frame, *, features: bool) -> dict:
+        k = int(frame.index)
         f = self.cache.get(k)
         if f is None:
-            left, blank_l = self._image(self.left_stream, k, 0)
-            right, blank_r = self._image(self.right_stream, k, 1)
+            left, blank_l = self._image(
+                frame.images[self.left_name], self.left_calib.modality == "thermal", 0
+            )
+            right, blank_r = self._image(
+                frame.images[self.right_name], self.right_calib.modality == "thermal", 1
+            )
             f = {"left": left, "right": right, "blank": blank_l or blank_r}
             self.cache[k] = f
             for old in [i for i in self.cache if i < k - 1 or i > k + 1]:
@@ -203,7 +208,7 @@ class _Pair:
             region_l = None if self.rect.identity else self.rect.valid_left
             region_r = None if self.rect.identity else self.rect.valid_right
             q_l, q_r = (o["thermal_quality"] if s.modality == "thermal" else o["quality"]
-                        for s in (self.left_stream, self.right_stream))  # fmt: skip
+                        for s in (self.left_calib, self.right_calib))  # fmt: skip
             kw = dict(grid=o["grid"], min_distance=o["min_distance"],
                       polarity_invariant=self.polarity)  # fmt: skip
             fl = ft.extract(f["left"], capacity=n, quality=q_l, region=region_l, **kw)
@@ -243,7 +248,7 @@ class _Pair:
 
 
 class Frontend:
-    """Stereo VO front-end of one camera configuration over a sequence (module note).
+    """Stereo VO front-end of one camera configuration on a calibrated rig (module note).
 
     Attributes:
         config: one of `CONFIGS`.
@@ -251,12 +256,12 @@ class Frontend:
         baseline: metres, of the reference pair.
         body_from_camera: `T_bc` of the rectified reference camera.
         capacity: N.
-        num_frames: frames of the sequence; `process(k)` takes 0 <= k < num_frames - 1.
+        cameras: the names of the cameras whose images `process` reads from each `Frame`.
     """
 
     def __init__(
         self,
-        sequence: Sequence,
+        rig: RigCalibration,
         config: str,
         options: "FrontendOptions | None" = None,
         **overrides: Any,
@@ -264,16 +269,17 @@ class Frontend:
         """Build rectification maps and options.
 
         Args:
-            sequence: with the stereo pairs the configuration needs ("visible", "thermal",
+            rig: the cameras' calibration (`Sequence.rig`), with the stereo pairs the
+                configuration needs ("visible", "thermal",
                 "multispectral"; "fourway" needs "visible" and "thermal").
             config: one of `CONFIGS` (the front-end mode of a `msjax.vio.configs` entry).
             options: the `FrontendOptions` (None: the defaults).
             **overrides: fields of `FrontendOptions` replacing those of `options`
                 (`Frontend(seq, "visible", capacity=500)`).
         """
-        if not isinstance(sequence, Sequence):
+        if not isinstance(rig, RigCalibration):
             raise ValueError(
-                f"sequence must be a msjax.data.Sequence, got {type(sequence).__name__}"
+                f"rig must be a msjax.data.RigCalibration (Sequence.rig), got {type(rig).__name__}"
             )
         if config not in CONFIGS:
             raise ValueError(f"config must be one of {CONFIGS}, got {config!r}")
@@ -282,10 +288,10 @@ class Frontend:
             "multispectral": ("multispectral",), "fourway": ("visible", "thermal"),
         }[config]  # fmt: skip
         for pair in needs:
-            if pair not in sequence.stereo_pairs:
+            if pair not in rig.stereo_pairs:
                 raise ValueError(
-                    f"config {config!r} needs stereo pair {pair!r}; sequence {sequence.name!r} "
-                    f"has {sorted(sequence.stereo_pairs)}"
+                    f"config {config!r} needs stereo pair {pair!r}; the rig "
+                    f"has {sorted(rig.stereo_pairs)}"
                 )
         opts = FrontendOptions.of(options)
         if overrides:
@@ -293,20 +299,20 @@ class Frontend:
         self.options = opts
         self.config = config
         self.capacity = opts.capacity
-        self.sequence = sequence
+        self.rig = rig
         self._opt: dict[str, Any] = dataclasses.asdict(opts)
         self._link: dict[str, Any] = dict(
             link_radius=opts.link_radius, window=opts.ncc_window, min_score=opts.ncc_score
         )
         main = "visible" if config == "fourway" else config
-        left, right = sequence.stereo_pairs[main]
-        self._main = _Pair(sequence, left, right, config == "multispectral", self._opt)
+        left, right = rig.stereo_pairs[main]
+        self._main = _Pair(rig, left, right, config == "multispectral", self._opt)
         self._thermal: _Pair | None = None
         self._cross: _Pair | None = None
         if config == "fourway":
-            tl, tr = sequence.stereo_pairs["thermal"]
-            self._thermal = _Pair(sequence, tl, tr, False, self._opt)
-            self._cross = _Pair(sequence, left, tl, True, self._opt)
+            tl, tr = rig.stereo_pairs["thermal"]
+            self._thermal = _Pair(rig, tl, tr, False, self._opt)
+            self._cross = _Pair(rig, left, tl, True, self._opt)
             rv, rt, rc = self._main.rect, self._thermal.rect, self._cross.rect
             # All three rectifications rotate the original cameras about their centres.
             r_cv = rc.rect_from_left @ rv.rect_from_left.T
@@ -321,25 +327,34 @@ class Frontend:
         self.camera = self._main.rect.camera
         self.baseline = self._main.rect.baseline
         self.body_from_camera = self._main.rect.body_from_rectified_left
-        self.num_frames = len(self._main.left_stream.images)
+        pairs = [p for p in (self._main, self._thermal) if p is not None]
+        self.cameras = tuple(n for p in pairs for n in (p.left_name, p.right_name))
 
     def _empty(self, status: Code, counts: dict[str, int]) -> FrontendOutput:
         n = self.capacity
         z2, z3, f = np.zeros((n, 2)), np.zeros((n, 3)), np.zeros(n, bool)
         return FrontendOutput(z3, z2, z2.copy(), f, f.copy(), int(status), counts)
 
-    def process(self, k: int) -> FrontendOutput:
-        """Correspondences of frame pair (k, k+1) (`FrontendOutput`; never raises on content).
+    def process(self, first: Frame, second: Frame) -> FrontendOutput:
+        """Correspondences from frame `first` to frame `second` (`FrontendOutput`; never
+        raises on content).
 
-        Work on frame k+1 (normalised, rectified images) is kept and reused when the next call
-        is `process(k + 1)`.
+        Each `Frame` holds the images of `cameras` (more are ignored). The work on `second`
+        (normalised, rectified images) is kept by its index and reused when the next call's
+        `first` has that index, so a stream is processed as `process(f[k], f[k + 1])` for
+        k = 0, 1, ...
         """
-        k = int(k)
-        if not 0 <= k < self.num_frames - 1:
-            raise ValueError(f"k must be in [0, {self.num_frames - 2}], got {k}")
+        for frame in (first, second):
+            if not isinstance(frame, Frame):
+                raise ValueError(f"frames must be msjax.data.Frame, got {type(frame).__name__}")
+            missing = [n for n in self.cameras if n not in frame.images]
+            if missing:
+                raise ValueError(f"frame {frame.index} has no image of camera(s) {missing}")
+        if int(first.index) == int(second.index):
+            raise ValueError(f"the two frames have the same index {first.index}")
         o = self._opt
-        f0 = self._main.frame(k, features=True)
-        f1 = self._main.frame(k + 1, features=False)
+        f0 = self._main.frame(first, features=True)
+        f1 = self._main.frame(second, features=False)
         counts = {"features": f0["features"].num_valid, "stereo_matches": f0["matches"].num_valid,
                   "triangulated": int(np.count_nonzero(f0["points_mask"]))}  # fmt: skip
         if f0["blank"] or f1["blank"]:
@@ -350,11 +365,11 @@ class Frontend:
             return self._empty(FrontendStatus.no_stereo_matches, counts)
         keep = f0["points_mask"].copy()
         if self._thermal is not None and self._cross is not None:
-            t0 = self._thermal.frame(k, features=False)
-            t1 = self._thermal.frame(k + 1, features=False)
+            t0 = self._thermal.frame(first, features=False)
+            t1 = self._thermal.frame(second, features=False)
             if t0["blank"] or t1["blank"]:
                 return self._empty(FrontendStatus.blank_image, counts)
-            c0 = self._cross.frame(k, features=False)
+            c0 = self._cross.frame(first, features=False)
             links = link_fourway(
                 f0["points"], keep, (c0["left"], c0["right"]), self._rigs[0],
                 (t0["left"], t0["right"]), self._rigs[1], **self._link,

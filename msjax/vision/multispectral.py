@@ -21,9 +21,10 @@ in the thermal-left image within `link_radius` pixels of the predicted disparity
 thermal-left window then correlates (signed NCC) with the thermal-right image within
 `link_radius` of the thermal pair's predicted disparity: three images agree with one depth.
 
-`Frontend(sequence, config).process(k)` turns the frame pair (k, k+1) into 3D-2D
-correspondences for the VO back-end (`msjax.vio.stereo_vo.estimate_motion`). What it outputs per
-configuration (`CONFIGS`):
+`Frontend(rig, config).process(frame_k, frame_k1)` turns two `msjax.data.Frame`s (the images of
+frames k and k+1, by camera name) of a calibrated rig (`msjax.data.RigCalibration`, e.g.
+`Sequence.rig`) into 3D-2D correspondences for the VO back-end
+(`msjax.vio.stereo_vo.estimate_motion`). What it outputs per configuration (`CONFIGS`):
 - "visible" / "thermal": the rectified stereo pair of that modality; 3D points triangulated at
   k in the rectified left camera; their left pixels at k+1 (KLT with forward-backward check);
   their right pixels at k+1 (KLT in the right images, checked against the epipolar band).

@@ -7,7 +7,7 @@ note of `msjax.vision.stereo`, which re-exports `Rectifier`; "module note" below
 import cv2
 import numpy as np
 
-from msjax.data.sequence import CameraStream, Sequence
+from msjax.data.calibration import CameraCalibration, RigCalibration
 from msjax.geometry import se3
 from msjax.geometry.camera import PinholeCamera
 
@@ -27,13 +27,13 @@ def _numpy_pose(r: np.ndarray, t: np.ndarray) -> se3.Pose:
     return se3.Pose(np.asarray(r, np.float64), np.asarray(t, np.float64))  # type: ignore[arg-type]
 
 
-def _distortion(stream: CameraStream) -> np.ndarray:
+def _distortion(stream: CameraCalibration) -> np.ndarray:
     d = np.asarray(stream.distortion, np.float64).reshape(-1)
     return np.zeros(4) if d.size == 0 else d
 
 
 class Rectifier:
-    """Rectification of one stereo pair (two `CameraStream`s), maps computed once.
+    """Rectification of one stereo pair (two `CameraCalibration`s), maps computed once.
 
     Attributes:
         camera: the shared rectified `PinholeCamera` (numpy floats).
@@ -50,8 +50,8 @@ class Rectifier:
 
     def __init__(
         self,
-        left: CameraStream,
-        right: CameraStream,
+        left: CameraCalibration,
+        right: CameraCalibration,
         *,
         method: str = "auto",
         size: tuple[int, int] | None = None,
@@ -64,10 +64,12 @@ class Rectifier:
             method: "auto", "opencv" or "fusiello" (module note).
             size: (width, height) of the rectified images; default the left resolution.
         """
-        if not isinstance(left, CameraStream):
-            raise ValueError(f"left must be a CameraStream, got {type(left).__name__}")
-        if not isinstance(right, CameraStream):
-            raise ValueError(f"right must be a CameraStream, got {type(right).__name__}")
+        for side, cam in (("left", left), ("right", right)):
+            if not isinstance(cam, CameraCalibration):
+                raise ValueError(
+                    f"{side} must be a CameraCalibration (CameraStream.calibration), "
+                    f"got {type(cam).__name__}"
+                )
         if method not in _METHODS:
             raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
         self.size = tuple(int(v) for v in (size or left.resolution))
@@ -155,14 +157,16 @@ class Rectifier:
         return r1, r2, k_new, float(np.linalg.norm(centre_r))
 
     @classmethod
-    def from_sequence(cls, sequence: Sequence, pair: str, **kwargs) -> "Rectifier":
-        """The rectifier of `sequence.stereo_pairs[pair]` (e.g. "visible", "multispectral")."""
-        if pair not in sequence.stereo_pairs:
+    def for_pair(cls, rig: RigCalibration, pair: str, **kwargs) -> "Rectifier":
+        """The rectifier of `rig.stereo_pairs[pair]` (e.g. "visible", "multispectral")."""
+        if not isinstance(rig, RigCalibration):
             raise ValueError(
-                f"pair {pair!r} not in sequence {sequence.name!r}: {sorted(sequence.stereo_pairs)}"
+                f"rig must be a RigCalibration (Sequence.rig), got {type(rig).__name__}"
             )
-        left, right = sequence.stereo_pairs[pair]
-        return cls(sequence.cameras[left], sequence.cameras[right], **kwargs)
+        if pair not in rig.stereo_pairs:
+            raise ValueError(f"pair {pair!r} not in the rig: {sorted(rig.stereo_pairs)}")
+        left, right = rig.pair(pair)
+        return cls(left, right, **kwargs)
 
     def _one(self, image: np.ndarray, side: int, name: str) -> np.ndarray:
         img = np.asarray(image)

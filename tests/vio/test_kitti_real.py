@@ -65,10 +65,11 @@ def test_frontend_ncc_and_left_only_tracking_on_a_real_pair():
 
     seq = _clip()
     opts = dict(capacity=1500, grid=(16, 5), max_depth=80.0)
-    ncc = vision.Frontend(seq, "visible", stereo_matcher="ncc", **opts).process(10)
-    desc = vision.Frontend(seq, "visible", **opts).process(10)
-    left = vision.Frontend(seq, "visible", stereo_matcher="ncc", track_right=False, **opts)
-    left_only = left.process(10)
+    pair = (seq.frame(10), seq.frame(11))
+    ncc = vision.Frontend(seq.rig, "visible", stereo_matcher="ncc", **opts).process(*pair)
+    desc = vision.Frontend(seq.rig, "visible", **opts).process(*pair)
+    left = vision.Frontend(seq.rig, "visible", stereo_matcher="ncc", track_right=False, **opts)
+    left_only = left.process(*pair)
     assert ncc.status == desc.status == vision.FrontendStatus.ok
     assert ncc.counts["stereo_matches"] > 1.4 * desc.counts["stereo_matches"]
     assert ncc.mask_right.sum() > 0.5 * ncc.mask.sum()

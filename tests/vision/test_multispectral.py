@@ -13,6 +13,11 @@ DEPTH = 3.0
 STEP = np.array([0.02, 0.0, 0.03])
 
 
+def _process(fe: Frontend, seq, k: int):
+    """The front-end on the frame pair (k, k+1) of `seq`."""
+    return fe.process(seq.frame(k, fe.cameras), seq.frame(k + 1, fe.cameras))
+
+
 @pytest.fixture(scope="module")
 def plane():
     return plane_sequence(frames=3, depth=DEPTH, step=STEP)
@@ -39,9 +44,9 @@ def _ground_truth(fe: Frontend, out, k: int):
 
 @pytest.mark.parametrize("config", CONFIGS)
 def test_frontend_recovers_exact_geometry(plane, config):
-    fe = Frontend(plane, config)
+    fe = Frontend(plane.rig, config)
     for k in (0, 1):  # the second call reuses frame 1's work
-        out = fe.process(k)
+        out = _process(fe, plane, k)
         assert out.status == FrontendStatus.ok
         n = fe.capacity
         assert out.points.shape == (n, 3) and out.pixels.shape == (n, 2)
@@ -64,12 +69,15 @@ def test_frontend_recovers_exact_geometry(plane, config):
 
 
 def test_frontend_attributes(plane):
-    vis = Frontend(plane, "visible")
+    vis = Frontend(plane.rig, "visible")
     np.testing.assert_allclose(vis.baseline, 0.12, rtol=1e-6)  # rig: +-6 cm
-    assert vis.num_frames == 3
-    th = Frontend(plane, "thermal")
+    assert vis.cameras == ("visible_left", "visible_right")
+    th = Frontend(plane.rig, "thermal")
     np.testing.assert_allclose(th.baseline, 0.25, rtol=1e-6)
-    msp = Frontend(plane, "multispectral")
+    assert Frontend(plane.rig, "fourway").cameras == (
+        "visible_left", "visible_right", "thermal_left", "thermal_right"
+    )
+    msp = Frontend(plane.rig, "multispectral")
     # visible_left to thermal_left: 6.5 cm left, 8 cm down, 3 cm back.
     np.testing.assert_allclose(msp.baseline, np.sqrt(0.065**2 + 0.08**2 + 0.03**2), rtol=1e-5)
     r = np.asarray(msp.body_from_camera.rotation)
@@ -91,7 +99,7 @@ def _constant(value):
 )
 def test_blacked_out_modality_gives_status(config, camera, status):
     seq = plane_sequence(frames=2, override=lambda n, k, img: img * 0 if n == camera else img)
-    out = Frontend(seq, config).process(0)
+    out = _process(Frontend(seq.rig, config), seq, 0)
     assert out.status == status
     assert not out.mask.any() and not out.mask_right.any()
     assert np.all(np.isfinite(out.points))
@@ -101,33 +109,38 @@ def test_zero_features_zero_disparity_and_saturation():
     # A linear ramp has texture (not blank) but no corner anywhere.
     ramp = np.tile(np.linspace(0, 255, 640).astype(np.uint8), (480, 1))
     seq = plane_sequence(frames=2, override=lambda n, k, img: ramp if "visible" in n else img)
-    assert Frontend(seq, "visible").process(0).status == FrontendStatus.no_features
+    assert _process(Frontend(seq.rig, "visible"), seq, 0).status == FrontendStatus.no_features
     # Right image == left image: zero disparity everywhere, no stereo match may survive.
     seq = plane_sequence(frames=2)
     same = replace_images(seq, "visible_right", lambda k: seq.cameras["visible_left"].images[k])
-    out = Frontend(same, "visible").process(0)
+    out = _process(Frontend(same.rig, "visible"), same, 0)
     assert out.status == FrontendStatus.no_stereo_matches and not out.mask.any()
     # A saturated visible image (glare): blank.
     sat = plane_sequence(frames=2, override=lambda n, k, img: img * 0 + 255 if n == "visible_left"
                          else img)  # fmt: skip
-    assert Frontend(sat, "visible").process(0).status == FrontendStatus.blank_image
+    assert _process(Frontend(sat.rig, "visible"), sat, 0).status == FrontendStatus.blank_image
 
 
-def test_frontend_rejects_bad_arguments(plane):
+def test_frontend_rejects_bad_arguments(plane, unchecked):
     with pytest.raises(ValueError, match="config"):
-        Frontend(plane, "infrared")
-    with pytest.raises(ValueError, match="k must be"):
-        Frontend(plane, "visible").process(2)
-    with pytest.raises(ValueError, match="sequence"):
-        Frontend("plane", "visible")  # type: ignore[arg-type]
+        Frontend(plane.rig, "infrared")
+    fe = Frontend(plane.rig, "visible")
+    with pytest.raises(ValueError, match="same index"):
+        fe.process(plane.frame(1), plane.frame(1))
+    with pytest.raises(ValueError, match="no image of camera"):
+        fe.process(plane.frame(0, ["visible_left"]), plane.frame(1))
+    with unchecked(), pytest.raises(ValueError, match="must be msjax.data.Frame"):
+        fe.process(plane.frame(0), {"visible_left": 0})  # type: ignore[arg-type]
+    with unchecked(), pytest.raises(ValueError, match="RigCalibration"):
+        Frontend(plane, "visible")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="capacity"):
-        Frontend(plane, "visible", capacity=0)
+        Frontend(plane.rig, "visible", capacity=0)
 
 
 def test_frontend_needs_the_stereo_pair(shared_data):
     pairs = tno.read_pairs(shared_data / "tno_vis_lwir")
     with pytest.raises(ValueError, match="stereo pair"):
-        Frontend(pairs, "visible")
+        Frontend(pairs.rig, "visible")
 
 
 def test_cross_modal_polarity_invariance():
@@ -175,11 +188,11 @@ def test_frontend_on_euroc_at_rest(shared_data):
     from msjax.data import euroc
 
     seq = euroc.read_sequence(shared_data / "euroc_v101_stereo")
-    fe = Frontend(seq, "visible")
-    assert fe.num_frames == 10
+    fe = Frontend(seq.rig, "visible")
+    assert seq.num_frames == 10
     moves, valid = [], []
     for k in range(0, 9, 4):
-        out = fe.process(k)
+        out = _process(fe, seq, k)
         assert out.status == FrontendStatus.ok
         valid.append(out.counts["valid"])
         moves.append(np.linalg.norm(out.pixels[out.mask] - _left_pixels(fe, out), axis=1))
@@ -205,15 +218,15 @@ def test_threaded_frontend_equals_sequential(plane, config):
     from msjax.vio import vo_runner
 
     n = len(plane.cameras["visible_left"].timestamps)
-    _, seq_out = vo_runner._frontend_outputs(plane, config, n, {}, 1, False)
-    _, par_out = vo_runner._frontend_outputs(plane, config, n, {}, 2, False)
+    _, seq_out = vo_runner._frontend_outputs(plane, config, n, FrontendOptions(), 1, False)
+    _, par_out = vo_runner._frontend_outputs(plane, config, n, FrontendOptions(), 2, False)
     assert len(seq_out) == len(par_out) == n - 1
     for a, b in zip(seq_out, par_out, strict=True):
         assert a.status == b.status and a.counts == b.counts
         for f in ("points", "pixels", "pixels_right", "mask", "mask_right"):
             np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
     with pytest.raises(ValueError, match="workers"):
-        vo_runner._frontend_outputs(plane, config, n, {}, 0, False)
+        vo_runner._frontend_outputs(plane, config, n, FrontendOptions(), 0, False)
 
 
 def test_frontend_options_are_validated_and_override():

@@ -21,7 +21,7 @@ def _project(k, x):
 
 def test_synthetic_pairs_rectify_to_identity(plane):
     for pair, baseline in (("visible", 0.12), ("thermal", 0.25)):
-        r = stereo.Rectifier.from_sequence(plane, pair)
+        r = stereo.Rectifier.for_pair(plane.rig, pair)
         left = plane.cameras[plane.stereo_pairs[pair][0]]
         assert r.method == "opencv" and r.identity
         np.testing.assert_allclose(r.rect_from_left, np.eye(3), atol=1e-12)
@@ -39,7 +39,7 @@ def test_synthetic_pairs_rectify_to_identity(plane):
 def test_cross_modal_rectification_is_exact():
     """visible_left + thermal_left: different intrinsics and sizes, a mostly vertical offset."""
     seq = plane_sequence(frames=1)
-    r = stereo.Rectifier.from_sequence(seq, "multispectral")
+    r = stereo.Rectifier.for_pair(seq.rig, "multispectral")
     assert r.method == "fusiello" and not r.identity and r.size == (640, 480)
     for rot in (r.rect_from_left, r.rect_from_right):
         np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-12)
@@ -59,11 +59,11 @@ def test_cross_modal_rectification_is_exact():
     np.testing.assert_allclose(ul[:, 0] - ur[:, 0], r.k[0, 0] * r.baseline / rl[:, 2], rtol=1e-9)
     np.testing.assert_allclose(r.baseline, np.linalg.norm(t_bt - t_bl), rtol=1e-6)
     with pytest.raises(ValueError, match="vertical"):
-        stereo.Rectifier(vis, th, method="opencv")
+        stereo.Rectifier(vis.calibration, th.calibration, method="opencv")
 
 
 def test_plane_matches_and_depth(plane):
-    r = stereo.Rectifier.from_sequence(plane, "visible")
+    r = stereo.Rectifier.for_pair(plane.rig, "visible")
     left = plane.cameras["visible_left"].images[0]
     right = plane.cameras["visible_right"].images[0]
     fl, fr = ft.extract(left), ft.extract(right, capacity=600)
@@ -101,7 +101,7 @@ def test_zero_disparity_and_invalid_depth(plane):
 
 def test_euroc_rectified_rows_agree(shared_data):
     seq = euroc.read_sequence(shared_data / "euroc_v101_stereo")
-    r = stereo.Rectifier.from_sequence(seq, "visible")
+    r = stereo.Rectifier.for_pair(seq.rig, "visible")
     assert r.method == "opencv" and not r.identity
     dys, depths = [], []
     for k in range(0, 10, 2):
@@ -130,7 +130,7 @@ def test_rendered_synthetic_depth(tmp_path, monkeypatch):
     """On the renderer's images, stereo depth agrees with its ground-truth depth map."""
     monkeypatch.setenv("MSJAX_CACHE", str(tmp_path))
     seq = synthetic.sequence("traj1-none-objects", duration=1.0, resolution=(320, 240))
-    r = stereo.Rectifier.from_sequence(seq, "visible")
+    r = stereo.Rectifier.for_pair(seq.rig, "visible")
     assert r.identity
     left, right = seq.cameras["visible_left"].images[0], seq.cameras["visible_right"].images[0]
     fl, fr = ft.extract(left, capacity=200), ft.extract(right, capacity=400)
@@ -207,17 +207,21 @@ def test_match_ncc_windows_textureless_and_bad_arguments():
         stereo.match_ncc(left, right.astype(np.float32), f.points, f.mask)
 
 
-def test_bad_arguments(plane):
+def test_bad_arguments(plane, unchecked):
     vis = plane.cameras["visible_left"]
-    with pytest.raises(ValueError, match="left"):
-        stereo.Rectifier("cam0", vis)  # type: ignore[arg-type]
+    with unchecked(), pytest.raises(ValueError, match="left"):
+        stereo.Rectifier("cam0", vis.calibration)  # type: ignore[arg-type]
+    with unchecked(), pytest.raises(ValueError, match="CameraCalibration"):
+        stereo.Rectifier(vis, vis.calibration)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="method"):
-        stereo.Rectifier(vis, plane.cameras["visible_right"], method="bouguet")
+        stereo.Rectifier(vis.calibration, plane.rig.cameras["visible_right"], method="bouguet")
     with pytest.raises(ValueError, match="baseline"):
-        stereo.Rectifier(vis, vis)
+        stereo.Rectifier(vis.calibration, vis.calibration)
+    with unchecked(), pytest.raises(ValueError, match="RigCalibration"):
+        stereo.Rectifier.for_pair(plane, "visible")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="pair"):
-        stereo.Rectifier.from_sequence(plane, "infrared")
-    r = stereo.Rectifier.from_sequence(plane, "visible")
+        stereo.Rectifier.for_pair(plane.rig, "infrared")
+    r = stereo.Rectifier.for_pair(plane.rig, "visible")
     with pytest.raises(ValueError, match="left"):
         r.rectify(np.zeros((10, 10), np.uint8), np.zeros((480, 640), np.uint8))
     f = ft.extract(vis.images[0], capacity=10)
