@@ -7,6 +7,7 @@ they need only `msjax.geometry` and `msjax.errors` (DESIGN.md §1).
 """
 
 import os
+from collections.abc import Sequence as SequenceOf
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -40,12 +41,12 @@ class Trajectory(NamedTuple):
     @classmethod
     def checked(
         cls,
-        timestamps: ArrayLike,
-        positions: ArrayLike,
-        quaternions: ArrayLike,
+        timestamps: ArrayLike | SequenceOf[float],
+        positions: ArrayLike | SequenceOf[SequenceOf[float]],
+        quaternions: ArrayLike | SequenceOf[SequenceOf[float]],
         *,
         path: str | os.PathLike | None = None,
-        lines: ArrayLike | None = None,
+        lines: ArrayLike | SequenceOf[int] | None = None,
         name: str = "trajectory",
     ) -> "Trajectory":
         """A validated trajectory of numpy float64 arrays, from rows read or built by hand.

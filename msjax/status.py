@@ -106,7 +106,7 @@ class Status(_Vocabulary):
     def counts(cls, statuses: ArrayLike) -> dict[str, int]:
         """`{name: count}` of the codes in `statuses` (only those present), the JSON mapping."""
         values, counts = np.unique(np.asarray(statuses).astype(int), return_counts=True)
-        return {cls.name(v): int(n) for v, n in zip(values, counts, strict=True)}
+        return {cls.name(int(v)): int(n) for v, n in zip(values, counts, strict=True)}
 
     @classmethod
     def check(cls, x: Any, statuses: ArrayLike, what: str = "") -> Any:

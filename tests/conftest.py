@@ -1,4 +1,5 @@
-"""Strict test configuration (STYLE.md "Tests"): float64, rank promotion raises, fixed keys."""
+"""Strict test configuration (STYLE.md "Tests"): float64, rank and dtype promotion strict, fixed
+keys; pyproject's `addopts` also checks msjax's annotations at runtime (jaxtyping + beartype)."""
 
 import atexit
 import os
@@ -10,6 +11,8 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+# No implicit dtype promotion (float32 with float64, int with float): each cast is explicit.
+jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 
 def _session_compile_cache() -> None:
@@ -36,6 +39,30 @@ _session_compile_cache()
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+
+
+@pytest.fixture
+def unchecked():
+    """A context manager that turns the test-time annotation checks off inside it.
+
+    The run checks msjax's jaxtyping annotations with beartype (pyproject's `addopts`), so a
+    call that breaks an annotation raises `jaxtyping.TypeCheckError` before the function runs.
+    A test of the library's own bad-input errors (the one line a user sees, who runs without
+    the checker) calls it inside `with unchecked():`.
+    """
+    import contextlib
+
+    import jaxtyping
+
+    @contextlib.contextmanager
+    def off():
+        jaxtyping.config.update("jaxtyping_disable", True)
+        try:
+            yield
+        finally:
+            jaxtyping.config.update("jaxtyping_disable", False)
+
+    return off
 
 
 @pytest.fixture

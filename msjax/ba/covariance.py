@@ -137,7 +137,7 @@ def gauss_newton(
     cov, status = from_information(info, eps=eps, invalid_variance=invalid_variance)
     if scale_by_residuals:
         dof = jnp.sum(valid) - n
-        s2 = jnp.where(dof > 0, jnp.sum(w * e * e) / jnp.maximum(dof, 1), 1.0)
+        s2 = jnp.where(dof > 0, jnp.sum(w * e * e) / jnp.maximum(dof, 1).astype(j.dtype), 1.0)
         cov = jnp.where(status == CovarianceStatus.ok, s2 * cov, cov)
     return cov, status
 

@@ -375,13 +375,13 @@ def _solve(
     inliers = point_ok & (s < inlier_threshold * inlier_threshold)
     num_inliers = jnp.sum(inliers)
     cost = jnp.sum(jnp.where(point_ok, kern.rho, 0.0))
-    need = jnp.maximum(MIN_POINTS, min_inlier_ratio * n_valid)
+    need = jnp.maximum(MIN_POINTS, min_inlier_ratio * n_valid.astype(dtype))
 
     status = jnp.where(
         cov_status == cov_lib.CovarianceStatus.ok, BAStatus.ok, BAStatus.singular_covariance
     )
     status = jnp.where(result == optx.RESULTS.successful, status, BAStatus.not_converged)
-    status = jnp.where(num_inliers >= need, status, BAStatus.too_few_inliers)
+    status = jnp.where(num_inliers.astype(dtype) >= need, status, BAStatus.too_few_inliers)
     status = jnp.where(finite_delta, status, BAStatus.nonfinite)
     status = jnp.where(n_valid >= MIN_POINTS, status, BAStatus.too_few_points)
     status = jnp.where(input_ok, status, BAStatus.invalid_input)

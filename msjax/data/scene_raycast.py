@@ -124,7 +124,7 @@ def intersect(
     lz = rz + box_t * dz + h[:, 2]
     best_t = jnp.where(on_box, box_t, best_t)
     best_s = jnp.where(
-        on_box, (6 + 6 * k + ax * 2 + (d_ax < 0).astype(ax.dtype)).astype(jnp.int32), best_s
+        on_box, (6 + 6 * k + ax * 2 + (d_ax < 0).astype(k.dtype)).astype(jnp.int32), best_s
     )
     best_u = jnp.where(on_box, jnp.where(ax == 0, ly, lx), best_u)
     best_v = jnp.where(on_box, jnp.where(ax == 2, ly, lz), best_v)

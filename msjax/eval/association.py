@@ -107,12 +107,15 @@ def synchronize(
     return take(ref, ref_idx), take(est, est_idx)
 
 
-def pairs_by_index(num_poses: int, delta: int, *, all_pairs: bool = False) -> np.ndarray:
+def pairs_by_index(
+    num_poses: int, delta: int | float, *, all_pairs: bool = False
+) -> np.ndarray:
     """RPE pose pairs `delta` frames apart (evo's `filter_pairs_by_index`).
 
     Args:
         num_poses: number of (associated) poses n.
-        delta: index distance, >= 1.
+        delta: index distance, a whole number >= 1 (an integer-valued float such as 2.0 is
+            accepted).
         all_pairs: every `(i, i + delta)`; otherwise consecutive pairs of `0, delta, 2 delta...`.
 
     Returns:

@@ -31,7 +31,7 @@ filter unchanged (status bit 4); one whose NIS exceeds the gate likewise (status
 filter state stays finite whenever the initial state is.
 """
 
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import equinox as eqx
 import jax
@@ -115,6 +115,7 @@ class UpdateInfo(NamedTuple):
     log_det: Float[Array, ""]
 
 
+@runtime_checkable
 class Model(Protocol):
     """What `update` needs of a measurement model (see `msjax.filters.measurements`)."""
 
@@ -337,7 +338,8 @@ def update(
 def run(
     params: NoiseParams, inputs: RunInputs, initial: FilterState, *, model: Model,
     gate: float | Float[ArrayLike, ""] | None = None, method: str = "euler",
-    imu_limits: tuple[float, float] | None = None, hold_skipped: bool = False,
+    imu_limits: tuple[Float[ArrayLike, ""], Float[ArrayLike, ""]] | None = None,
+    hold_skipped: bool = False,
 ) -> RunOutputs:
     """The ESKF over n IMU samples as one `lax.scan` (DESIGN.md §5).
 

@@ -8,11 +8,11 @@ bands.
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Float, Real
 
 
 @jax.jit
-def chi2_ppf(p: Float[ArrayLike, "*b"], dof: Float[ArrayLike, "*b"]) -> Float[Array, "*b"]:
+def chi2_ppf(p: Float[ArrayLike, "*#b"], dof: Real[ArrayLike, "*#b"]) -> Float[Array, "..."]:
     """Chi-square quantile `F⁻¹(p; dof)` by bisection on `F(x) = P(dof/2, x/2)` (`gammainc`).
 
     Bisection on `[0, dof + 40 sqrt(2 dof) + 100]` (beyond any quantile with `p <= 1 - 1e-16`)

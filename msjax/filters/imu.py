@@ -198,8 +198,8 @@ def simulate_measurements(
     noise: ImuNoise,
     *,
     gravity: Float[ArrayLike, "3"] | tuple[float, float, float] = GRAVITY,
-    initial_accel_bias: Float[ArrayLike, "3"] = 0.0,
-    initial_gyro_bias: Float[ArrayLike, "3"] = 0.0,
+    initial_accel_bias: Float[ArrayLike, "3"] | Float[ArrayLike, ""] = 0.0,
+    initial_gyro_bias: Float[ArrayLike, "3"] | Float[ArrayLike, ""] = 0.0,
 ) -> ImuMeasurements:
     """Noisy IMU samples `a_m = Rᵀ(a_t - g) + a_b + a_n`, `w_m = w_t + w_b + w_n`.
 

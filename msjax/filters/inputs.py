@@ -60,7 +60,7 @@ def scatter(
     z: Float[ArrayLike, "r ... m"],
     z_cov: Float[ArrayLike, "r ... m m"],
     mask: Bool[ArrayLike, "r ..."] | None = None,
-    clone: Bool[ArrayLike, " r"] | bool | None = None,
+    clone: Bool[ArrayLike, " r"] | Bool[ArrayLike, ""] | None = None,
 ) -> RunInputs:
     """`RunInputs` from IMU steps and measurement rows (pure; module docstring).
 
@@ -142,7 +142,7 @@ def make_inputs(
     z: Float[ArrayLike, "r ... m"] | None = None,
     z_cov: Float[ArrayLike, "r ... m m"] | None = None,
     mask: Bool[ArrayLike, "r ..."] | None = None,
-    clone: Bool[ArrayLike, " r"] | bool | None = None,
+    clone: Bool[ArrayLike, " r"] | Bool[ArrayLike, ""] | None = None,
     measurement_dim: int | None = None,
 ) -> RunInputs:
     """`RunInputs` from IMU timestamps and measurement rows, checked (DESIGN.md §15).

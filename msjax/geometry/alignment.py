@@ -82,7 +82,7 @@ def _umeyama_single(
     src = jnp.where(mask[:, None], src, 0.0)
     dst = jnp.where(mask[:, None], dst, 0.0)
     count = jnp.sum(mask)
-    w = mask / jnp.maximum(count, 1).astype(dtype)
+    w = mask.astype(dtype) / jnp.maximum(count, 1).astype(dtype)
     mu_s = jnp.sum(w[:, None] * src, axis=0)
     mu_d = jnp.sum(w[:, None] * dst, axis=0)
     a = src - mu_s[None]

@@ -43,8 +43,8 @@ def _as_k(k: PinholeCamera | ArrayLike, name: str) -> Array:
 
 
 def essential_from_pose(
-    rotation: Float[ArrayLike, "*b 3 3"], translation: Float[ArrayLike, "*b 3"]
-) -> Float[Array, "*b 3 3"]:
+    rotation: Float[ArrayLike, "*#b 3 3"], translation: Float[ArrayLike, "*#b 3"]
+) -> Float[Array, "*#b 3 3"]:
     """Essential matrix `E = [t]x R` of the relative pose `x_2 = R x_1 + t` (thesis eq. 2-5)."""
     r, t = _floats(rotation, translation)
     check_last_dims("rotation", r, (3, 3))
@@ -54,10 +54,10 @@ def essential_from_pose(
 
 
 def fundamental_from_essential(
-    essential: Float[ArrayLike, "*b 3 3"],
-    k1: PinholeCamera | Float[ArrayLike, "*b 3 3"],
-    k2: PinholeCamera | Float[ArrayLike, "*b 3 3"],
-) -> Float[Array, "*b 3 3"]:
+    essential: Float[ArrayLike, "*#b 3 3"],
+    k1: PinholeCamera | Float[ArrayLike, "*#b 3 3"],
+    k2: PinholeCamera | Float[ArrayLike, "*#b 3 3"],
+) -> Float[Array, "*#b 3 3"]:
     """Fundamental matrix `F = K_2⁻ᵀ E K_1⁻¹` (thesis eq. 9), by two triangular solves.
 
     Args:
@@ -79,10 +79,10 @@ def fundamental_from_essential(
 
 
 def essential_from_fundamental(
-    fundamental: Float[ArrayLike, "*b 3 3"],
-    k1: PinholeCamera | Float[ArrayLike, "*b 3 3"],
-    k2: PinholeCamera | Float[ArrayLike, "*b 3 3"],
-) -> Float[Array, "*b 3 3"]:
+    fundamental: Float[ArrayLike, "*#b 3 3"],
+    k1: PinholeCamera | Float[ArrayLike, "*#b 3 3"],
+    k2: PinholeCamera | Float[ArrayLike, "*#b 3 3"],
+) -> Float[Array, "*#b 3 3"]:
     """`E = K_2ᵀ F K_1`, the inverse of `fundamental_from_essential` (H&Z eq. 9.12)."""
     f = as_float(fundamental)
     check_last_dims("fundamental", f, (3, 3))
@@ -138,7 +138,7 @@ def _eight_point_single(x1: Array, x2: Array, mask: Array) -> tuple[Array, Array
     x1 = jnp.where(mask[:, None], x1, 0.0)
     x2 = jnp.where(mask[:, None], x2, 0.0)
     count = jnp.sum(mask)
-    w = mask / jnp.maximum(count, 1).astype(dtype)
+    w = mask.astype(dtype) / jnp.maximum(count, 1).astype(dtype)
     t1, t2 = _hartley(x1, w), _hartley(x2, w)
     one = jnp.ones((n, 1), dtype)
     h1 = jnp.concatenate([x1, one], -1) @ t1.T
@@ -185,11 +185,11 @@ def _points_and_mask(
 
 
 def eight_point(
-    x1: Float[ArrayLike, "*b n 2"],
-    x2: Float[ArrayLike, "*b n 2"],
+    x1: Float[ArrayLike, "*#b n 2"],
+    x2: Float[ArrayLike, "*#b n 2"],
     *,
-    mask: Bool[ArrayLike, "*b n"] | None = None,
-) -> tuple[Float[Array, "*b 3 3"], Bool[Array, "*b"]]:
+    mask: Bool[ArrayLike, "*#b n"] | None = None,
+) -> tuple[Float[Array, "*#b 3 3"], Bool[Array, "*#b"]]:
     """Normalised 8-point estimate of `M` with `x_2ᵀ M x_1 = 0` (Hartley 1997; H&Z Alg. 11.1).
 
     Each image's valid points are moved to zero mean and mean distance sqrt(2) from the origin,
@@ -214,10 +214,10 @@ def eight_point(
 
 
 def sampson_distance(
-    matrix: Float[ArrayLike, "*b 3 3"],
-    x1: Float[ArrayLike, "*b n 2"],
-    x2: Float[ArrayLike, "*b n 2"],
-) -> Float[Array, "*b n"]:
+    matrix: Float[ArrayLike, "*#b 3 3"],
+    x1: Float[ArrayLike, "*#b n 2"],
+    x2: Float[ArrayLike, "*#b n 2"],
+) -> Float[Array, "*#b n"]:
     """Squared Sampson distance of each correspondence to `x_2ᵀ M x_1 = 0` (H&Z eq. 11.9).
 
     `(x_2ᵀ M x_1)² / ((M x_1)_0² + (M x_1)_1² + (Mᵀ x_2)_0² + (Mᵀ x_2)_1²)`, in squared units of
@@ -321,11 +321,11 @@ def _recover_single(
 
 
 def recover_pose(
-    essential: Float[ArrayLike, "*b 3 3"],
-    x1: Float[ArrayLike, "*b n 2"],
-    x2: Float[ArrayLike, "*b n 2"],
+    essential: Float[ArrayLike, "*#b 3 3"],
+    x1: Float[ArrayLike, "*#b n 2"],
+    x2: Float[ArrayLike, "*#b n 2"],
     *,
-    mask: Bool[ArrayLike, "*b n"] | None = None,
+    mask: Bool[ArrayLike, "*#b n"] | None = None,
     max_depth: float = 50.0,
 ) -> RecoveredPose:
     """Relative pose from `E` by the cheirality test (H&Z §9.6.3; OpenCV `recoverPose`).

@@ -8,6 +8,7 @@ Python boundary); the solvers under study are the JAX ones.
 from typing import NamedTuple
 
 import numpy as np
+from jaxtyping import ArrayLike, Float
 
 from msjax.geometry.camera import PinholeCamera
 
@@ -92,7 +93,9 @@ def random_pnp_problems(
 
 
 def solution_errors(
-    problems: PnPProblems, rotation: np.ndarray, translation: np.ndarray
+    problems: PnPProblems,
+    rotation: Float[ArrayLike, "b 3 3"],
+    translation: Float[ArrayLike, "b 3"],
 ) -> tuple[np.ndarray, np.ndarray]:
     """Rotation error (degrees, geodesic) and translation error (% of mean depth) per problem."""
     rel = np.einsum("bji,bjk->bik", problems.rotation, np.asarray(rotation))

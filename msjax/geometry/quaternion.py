@@ -17,7 +17,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 from msjax.geometry.arrays import as_float, check_last_dims, cross, small_angle_threshold
 
 
-def multiply(p: Float[ArrayLike, "*b 4"], q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 4"]:
+def multiply(p: Float[ArrayLike, "*#b 4"], q: Float[ArrayLike, "*#b 4"]) -> Float[Array, "*#b 4"]:
     """Hamilton product `p ⊗ q` (Solà 2017 eq. 12); leading axes broadcast."""
     p, q = as_float(p), as_float(q)
     check_last_dims("p", p, (4,))
@@ -200,7 +200,7 @@ def log(q: Float[ArrayLike, "*b 4"]) -> Float[Array, "*b 3"]:
     return factor[..., None] * v
 
 
-def rotate(q: Float[ArrayLike, "*b 4"], v: Float[ArrayLike, "*b 3"]) -> Float[Array, "*b 3"]:
+def rotate(q: Float[ArrayLike, "*#b 4"], v: Float[ArrayLike, "*#b 3"]) -> Float[Array, "*#b 3"]:
     """`R(q) v` for a unit quaternion, as `v + 2 w (u x v) + 2 u x (u x v)`."""
     q, v = as_float(q), as_float(v)
     check_last_dims("q", q, (4,))
@@ -211,8 +211,8 @@ def rotate(q: Float[ArrayLike, "*b 4"], v: Float[ArrayLike, "*b 3"]) -> Float[Ar
 
 
 def integrate(
-    q: Float[ArrayLike, "*b 4"], omega: Float[ArrayLike, "*b 3"], dt: Float[ArrayLike, "*b"]
-) -> Float[Array, "*b 4"]:
+    q: Float[ArrayLike, "*#b 4"], omega: Float[ArrayLike, "*#b 3"], dt: Float[ArrayLike, "*#b"]
+) -> Float[Array, "*#b 4"]:
     """`q ⊗ Exp(omega dt)`, renormalised: body-frame angular rate `omega` (rad/s) over `dt` (s).
 
     This is the corrected quaternion update of thesis eq. 27/33 (DESIGN.md §16).
@@ -222,8 +222,8 @@ def integrate(
 
 
 def slerp(
-    q0: Float[ArrayLike, "*b 4"], q1: Float[ArrayLike, "*b 4"], t: Float[ArrayLike, "*b"]
-) -> Float[Array, "*b 4"]:
+    q0: Float[ArrayLike, "*#b 4"], q1: Float[ArrayLike, "*#b 4"], t: Float[ArrayLike, "*#b"]
+) -> Float[Array, "*#b 4"]:
     """Spherical linear interpolation `q0 ⊗ Exp(t Log(q0* ⊗ q1))` along the shorter arc.
 
     `t = 0` gives `q0`, `t = 1` gives `q1` (up to sign).

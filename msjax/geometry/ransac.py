@@ -28,10 +28,10 @@ _REFINE_ROUNDS = 2
 
 
 def required_iterations(
-    inlier_ratio: Float[ArrayLike, "*b"],
-    sample_size: Float[ArrayLike, "*b"],
-    confidence: Float[ArrayLike, "*b"],
-) -> Float[Array, "*b"]:
+    inlier_ratio: Float[ArrayLike, "*#b"],
+    sample_size: int,
+    confidence: Float[ArrayLike, "*#b"],
+) -> Float[Array, "*#b"]:
     """Number of random minimal samples needed to draw one all-inlier sample with a confidence.
 
     Args:
@@ -58,10 +58,10 @@ def required_iterations(
 
 
 def achieved_confidence(
-    inlier_ratio: Float[ArrayLike, "*b"],
-    sample_size: Float[ArrayLike, "*b"],
-    iterations: Float[ArrayLike, "*b"],
-) -> Float[Array, "*b"]:
+    inlier_ratio: Float[ArrayLike, "*#b"],
+    sample_size: int,
+    iterations: Float[ArrayLike, "*#b"],
+) -> Float[Array, "*#b"]:
     """Probability that `iterations` random minimal samples include an all-inlier one.
 
     Returns `1 - (1 - w^s)^N` (eq. 13 solved for `p`), in [0, 1]; `w = 1` with `N >= 1` gives 1,
@@ -140,12 +140,12 @@ def _minimal_samples(key: PRNGKeyArray, mask: Array, count: int) -> Array:
     nv = jnp.sum(mask)
     u = jax.random.uniform(key, (count, 3))
     span = jnp.maximum(nv - jnp.arange(3), 1)[None, :]
-    r = jnp.minimum(jnp.floor(u * span).astype(nv.dtype), span - 1)
+    r = jnp.minimum(jnp.floor(u * span.astype(u.dtype)).astype(nv.dtype), span - 1)
     i0, i1, i2 = r[:, 0], r[:, 1], r[:, 2]
-    i1 = i1 + (i1 >= i0)
+    i1 = i1 + (i1 >= i0).astype(r.dtype)
     lo, hi = jnp.minimum(i0, i1), jnp.maximum(i0, i1)
-    i2 = i2 + (i2 >= lo)
-    i2 = i2 + (i2 >= hi)
+    i2 = i2 + (i2 >= lo).astype(r.dtype)
+    i2 = i2 + (i2 >= hi).astype(r.dtype)
     picks = jnp.clip(jnp.stack([i0, i1, i2], axis=-1), 0, mask.shape[0] - 1)
     return order[picks]
 
@@ -267,7 +267,8 @@ def pnp_ransac(
         ratio = count.astype(dtype) / jnp.maximum(n_valid, 1).astype(dtype)
         # Too few valid points: no sample is drawn (the status is too_few_points anyway).
         enough = n_valid >= need
-        return enough & (i < max_chunks) & (i * chunk < required_iterations(ratio, 3, conf))
+        needed = required_iterations(ratio, 3, conf)
+        return enough & (i < max_chunks) & ((i * chunk).astype(dtype) < needed)
 
     init = (
         jnp.zeros((), jnp.int32), jnp.asarray(jnp.inf, dtype), jnp.eye(3, dtype=dtype),

@@ -117,8 +117,8 @@ def boxminus(a: Pose, b: Pose) -> Float[Array, "*b 6"]:
 
 
 def vector_boxplus(
-    z: Float[ArrayLike, "*b 6"], d: Float[ArrayLike, "*b 6"]
-) -> Float[Array, "*b 6"]:
+    z: Float[ArrayLike, "*#b 6"], d: Float[ArrayLike, "*#b 6"]
+) -> Float[Array, "*#b 6"]:
     """`z ⊕ d = [t + d_t, Log(Exp(r) Exp(d_θ))]` for a pose vector `z = [t, r = Log R]`.
 
     Pose vectors are the measurement space of `msjax.filters.measurements` (`AbsolutePose`,
@@ -133,8 +133,8 @@ def vector_boxplus(
 
 
 def vector_boxminus(
-    a: Float[ArrayLike, "*b 6"], b: Float[ArrayLike, "*b 6"]
-) -> Float[Array, "*b 6"]:
+    a: Float[ArrayLike, "*#b 6"], b: Float[ArrayLike, "*#b 6"]
+) -> Float[Array, "*#b 6"]:
     """`a ⊖ b = [t_a - t_b, Log(Exp(r_b)ᵀ Exp(r_a))]` for pose vectors, so `b ⊕ (a ⊖ b) = a`.
 
     The innovation of the pose measurement models (`z ⊖ h(x̂)`).
@@ -159,12 +159,12 @@ def adjoint(pose: Pose) -> Float[Array, "*b 6 6"]:
 
 
 def compose_covariance(
-    cov_a: Float[ArrayLike, "*b 6 6"],
-    rotation_a: Float[ArrayLike, "*b 3 3"],
-    motion_translation: Float[ArrayLike, "*b 3"],
-    motion_rotation: Float[ArrayLike, "*b 3 3"],
-    cov_motion: Float[ArrayLike, "*b 6 6"],
-) -> Float[Array, "*b 6 6"]:
+    cov_a: Float[ArrayLike, "*#b 6 6"],
+    rotation_a: Float[ArrayLike, "*#b 3 3"],
+    motion_translation: Float[ArrayLike, "*#b 3"],
+    motion_rotation: Float[ArrayLike, "*#b 3 3"],
+    cov_motion: Float[ArrayLike, "*#b 6 6"],
+) -> Float[Array, "*#b 6 6"]:
     """First-order covariance of `T_a · ΔT` from those of `T_a` and of `ΔT` (independent).
 
     Errors are in the ESKF's convention (`msjax.filters.state`): a pose's error is

@@ -21,13 +21,13 @@ def _common_float(*xs: ArrayLike) -> list[Array]:
 
 
 def stereo_depth(
-    x_left: Float[ArrayLike, "*b"],
-    x_right: Float[ArrayLike, "*b"],
-    focal: Float[ArrayLike, "*b"],
-    baseline: Float[ArrayLike, "*b"],
+    x_left: Float[ArrayLike, "*#b"],
+    x_right: Float[ArrayLike, "*#b"],
+    focal: Float[ArrayLike, "*#b"],
+    baseline: Float[ArrayLike, "*#b"],
     *,
     min_disparity: float = 1e-6,
-) -> tuple[Float[Array, "*b"], Bool[Array, "*b"]]:
+) -> tuple[Float[Array, "*#b"], Bool[Array, "*#b"]]:
     """Depth `Z = f B / (x_l - x_r)` of a rectified stereo match (thesis eq. 1).
 
     Args:
@@ -59,12 +59,12 @@ def stereo_depth(
 
 def triangulate_stereo(
     rig: StereoRig,
-    pixels_left: Float[ArrayLike, "*b 2"],
-    pixels_right: Float[ArrayLike, "*b 2"],
+    pixels_left: Float[ArrayLike, "*#b 2"],
+    pixels_right: Float[ArrayLike, "*#b 2"],
     *,
     min_disparity: float = 1e-6,
     max_row_error: float | None = None,
-) -> tuple[Float[Array, "*b 3"], Bool[Array, "*b"]]:
+) -> tuple[Float[Array, "*#b 3"], Bool[Array, "*#b"]]:
     """Left-camera-frame points of rectified stereo matches (thesis eq. 1 and the pinhole model).
 
     The rig must be rectified with the right camera `rig.baseline` along the left camera's +x
@@ -148,11 +148,11 @@ _dlt = jnp.vectorize(_dlt_single, signature="(v,r,c),(v,k),(v)->(d),()")
 
 
 def triangulate_dlt(
-    projections: Float[ArrayLike, "*b V 3 4"],
-    pixels: Float[ArrayLike, "*b V 2"],
+    projections: Float[ArrayLike, "*#b V 3 4"],
+    pixels: Float[ArrayLike, "*#b V 2"],
     *,
-    mask: Bool[ArrayLike, "*b V"] | None = None,
-) -> tuple[Float[Array, "*b 3"], Bool[Array, "*b"]]:
+    mask: Bool[ArrayLike, "*#b V"] | None = None,
+) -> tuple[Float[Array, "*#b 3"], Bool[Array, "*#b"]]:
     """Point seen in `V` views by the linear (homogeneous) DLT (Hartley & Zisserman §12.2).
 
     Each valid view `i` contributes the rows `u_i P_i3 - P_i1` and `v_i P_i3 - P_i2`, divided by

@@ -47,7 +47,7 @@ CONFIGS: dict[str, Spec] = {
 }
 
 
-def _upsample(x: Float[Array, "c h w"]) -> Float[Array, "c 2h 2w"]:
+def _upsample(x: Float[Array, "c h w"]) -> Float[Array, "c 2*h 2*w"]:
     """Nearest-neighbour x2 upsampling (exact inverse of the stride-2 sizes)."""
     return jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
 
@@ -250,7 +250,7 @@ def trainable(model: PoseModel, stage: str) -> PoseModel:
     for name in parts[stage]:
         sub = jax.tree.map(eqx.is_inexact_array, getattr(model, name))
 
-        def where(m: PoseModel, n: str = name) -> AbstractionNet:
+        def where(m: PoseModel, n: str = name) -> eqx.Module:
             return getattr(m, n)
 
         spec = eqx.tree_at(where, spec, sub)

@@ -36,7 +36,7 @@ from typing import Literal
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
+from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
 
 from msjax.nets import layers, losses
 from msjax.nets.pairs import Pairs
@@ -164,13 +164,16 @@ class FlowNetS(eqx.Module):
 
     def multiscale(
         self,
-        frames: Float[ArrayLike, "2 h w"],
+        frames: Float[ArrayLike, "c h w"],
         state: eqx.nn.State,
         *,
         key: PRNGKeyArray | None = None,
         inference: bool = False,
     ) -> tuple[tuple[Float[Array, "2 _ _"], ...], eqx.nn.State]:
-        """The five predictions flow6, ..., flow2 (coarse to fine) in pixels / `flow_scale`."""
+        """The five predictions flow6, ..., flow2 (coarse to fine) in pixels / `flow_scale`.
+
+        `frames` has `c = in_channels` channels (2: frames k and k+1).
+        """
         del key
         x = jnp.asarray(frames, layers.DTYPE)
         if x.ndim != 3 or x.shape[0] != self.in_channels:
@@ -195,7 +198,7 @@ class FlowNetS(eqx.Module):
 
     def __call__(
         self,
-        frames: Float[ArrayLike, "2 h w"],
+        frames: Float[ArrayLike, "c h w"],
         state: eqx.nn.State,
         *,
         key: PRNGKeyArray | None = None,
@@ -246,7 +249,7 @@ def multiscale_epe(
     model: FlowNetS,
     preds: Sequence[Float[Array, "n 2 _ _"]],
     flow: Float[ArrayLike, "n 2 h w"],
-    valid: Float[ArrayLike, "n h w"],
+    valid: Bool[ArrayLike, "n h w"],
 ) -> tuple[Float[Array, ""], Float[Array, ""]]:
     """FlowNet's weighted multi-scale EPE (px) and the EPE (px) of the finest prediction.
 

@@ -73,8 +73,8 @@ def input_resolution(config: str, resolution: tuple[int, int] | None) -> tuple[i
 
 
 def product_of_gaussians(
-    mu: Float[ArrayLike, "k d"], logvar: Float[ArrayLike, "k d"]
-) -> tuple[Float[Array, " d"], Float[Array, " d"]]:
+    mu: Float[ArrayLike, " k *d"], logvar: Float[ArrayLike, " k *d"]
+) -> tuple[Float[Array, "*d"], Float[Array, "*d"]]:
     """Product of `k` diagonal Gaussian densities (experts), renormalised: a Gaussian.
 
     `1/σ² = Σ_i 1/σ_i²` and `μ = σ² Σ_i μ_i / σ_i²` (precisions add, the mean is
@@ -359,9 +359,15 @@ def evaluate_fusenet(model: FuseNet, state: eqx.nn.State, batch: Pairs) -> dict[
     return metrics
 
 
-def fuse(model: FuseNet, state: eqx.nn.State, visible: Array, thermal: Array) -> Fused:
+def fuse(
+    model: FuseNet,
+    state: eqx.nn.State,
+    visible: Float[ArrayLike, "n h w"],
+    thermal: Float[ArrayLike, "n h w"],
+) -> Fused:
     """Inference-mode FuseNet over a batch `(n, h, w)` of visible / thermal images."""
-    out, _ = layers.vmap_batch(model, state, jnp.stack([visible, thermal], 1), None, True)
+    x = jnp.stack([layers.as_f32(visible), layers.as_f32(thermal)], 1)
+    out, _ = layers.vmap_batch(model, state, x, None, True)
     return out
 
 

@@ -40,7 +40,7 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, PRNGKeyArray
+from jaxtyping import Array, Key, PRNGKeyArray, UInt32
 
 from msjax.nets import layers, losses
 from msjax.nets.fusion import ENCODER_CHANNELS, Fused, FuseNet, input_resolution
@@ -81,10 +81,11 @@ def _conv_stack(
     convs: Sequence[tuple[int, int, int]],
     channels: Sequence[int],
     shape: tuple[int, int, int],
-    keys: PRNGKeyArray,
+    keys: Key[Array, " n"] | UInt32[Array, "n _"],
 ) -> tuple[layers.Sequential, tuple[int, int, int]]:
     """Conv blocks `(kernel, stride, padding)` x `channels` on `shape = (c, h, w)` inputs;
-    `keys` holds one initialisation key per block (stacked).
+    `keys` holds one initialisation key per block, stacked (`jax.random.split`: typed keys
+    `(n,)` or legacy uint32 key data `(n, 2)` or `(n, 4)`).
 
     Returns the blocks and their output shape `(c, h, w)` (sizes by `conv_output_size`).
     """

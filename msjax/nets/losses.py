@@ -28,8 +28,10 @@ def _f32(x: ArrayLike) -> Array:
     return jnp.asarray(x, dtype=DTYPE)
 
 
-def safe_norm(x: Float[ArrayLike, "*b d"], axis: int = -1) -> Float[Array, "*b"]:
+def safe_norm(x: Float[ArrayLike, "*s"], axis: int = -1) -> Float[Array, "*r"]:
     """Euclidean norm along `axis` whose value AND gradient are finite at exactly zero.
+
+    The result has the shape of `x` without `axis` (float32).
 
     Double-where trick: the square root sees 1 where the squared norm is 0, and the result is
     replaced by 0 there, so the gradient at the origin is 0 (a valid subgradient) instead of NaN.
@@ -58,14 +60,17 @@ def vector_errors(
 
 
 def pose_loss(
-    pred: Float[ArrayLike, "*b 6"], target: Float[ArrayLike, "*b 6"], lam: float
+    pred: Float[ArrayLike, "*b 6"],
+    target: Float[ArrayLike, "*b 6"],
+    lam: float | Float[ArrayLike, ""],
 ) -> Float[Array, ""]:
     """Pose loss `mean_b( ||t̂ - t||_2 + λ ||r̂ - r||_2 )` (thesis eq. 55-56).
 
     Args:
         pred, target: poses `[t (m), r = so3.log (rad)]`, shape `(*b, 6)`; the mean runs over
             all leading axes.
-        lam: rotation weight λ: 2 (thesis 4.1, DeepVIO), 20 (4.2), 15 (5.1-5.2).
+        lam: rotation weight λ: 2 (thesis 4.1, DeepVIO), 20 (4.2), 15 (5.1-5.2); a Python
+            number or a 0-d array (e.g. traced under `jit`).
 
     Returns:
         A float32 scalar; its gradient is finite (zero) where the error is exactly zero.
@@ -75,7 +80,9 @@ def pose_loss(
 
 
 def pose_terms(
-    pred: Float[ArrayLike, "n 6"], target: Float[ArrayLike, "n 6"], lam: float
+    pred: Float[ArrayLike, "n 6"],
+    target: Float[ArrayLike, "n 6"],
+    lam: float | Float[ArrayLike, ""],
 ) -> tuple[Float[Array, ""], dict[str, Float[Array, ""]]]:
     """The pose loss and its training metrics, for the pose networks' `loss` functions.
 
@@ -94,7 +101,9 @@ def pose_terms(
 
 
 def pose_metrics(
-    pred: Float[ArrayLike, "n 6"], target: Float[ArrayLike, "n 6"], lam: float | None = None
+    pred: Float[ArrayLike, "n 6"],
+    target: Float[ArrayLike, "n 6"],
+    lam: float | Float[ArrayLike, ""] | None = None,
 ) -> dict[str, Float[Array, ""]]:
     """Mean pose errors of predictions and of the zero-motion baseline (trainer contract).
 

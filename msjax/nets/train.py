@@ -91,6 +91,21 @@ def _keep_if(ok: Array, new: PyTree, old: PyTree) -> PyTree:
     return jax.tree.map(lambda a, b: jnp.where(ok, a, b) if eqx.is_array(a) else a, new, old)
 
 
+def optimizer_update(
+    optimizer: optax.GradientTransformation, grads: PyTree, opt_state: PyTree, params: PyTree
+) -> tuple[PyTree, PyTree]:
+    """`optimizer.update(grads, opt_state, params)` under standard dtype promotion.
+
+    optax (0.2.9) is not clean under `jax_numpy_dtype_promotion="strict"`: Adam's bias
+    correction computes `decay ** count`, a Python float to the power of the int32 step count,
+    which strict promotion refuses. Standard promotion is the computation optax intends (and
+    the one every run without the strict setting does), so results are unchanged; everything
+    outside the optimiser (loss, gradient, `apply_updates`) keeps the caller's setting.
+    """
+    with jax.numpy_dtype_promotion("standard"):
+        return optimizer.update(grads, opt_state, params)
+
+
 def step_function(loss_fn: LossFn, optimizer: optax.GradientTransformation) -> Callable[..., Any]:
     """The training step of `fit`, not compiled (`make_step` is its jitted form).
 
@@ -110,7 +125,7 @@ def step_function(loss_fn: LossFn, optimizer: optax.GradientTransformation) -> C
         leaves, treedef = jax.tree_util.tree_flatten(state)
         clone = jax.tree_util.tree_unflatten(treedef, leaves)
         (loss, (new_state, metrics)), grads = grad(params, rest, clone, batch, key)
-        updates, new_opt = optimizer.update(grads, opt_state, params)
+        updates, new_opt = optimizer_update(optimizer, grads, opt_state, params)
         new_params = eqx.apply_updates(params, updates)
         finite = jnp.isfinite(loss) & _is_finite_tree(grads)
         return (

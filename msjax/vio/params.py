@@ -211,7 +211,7 @@ def make(
     noise: imu.ImuNoise | eskf.NoiseParams,
     initial_sigma: ArrayLike | tuple[float, ...],
     *,
-    vo_variance_scale: ArrayLike | dict[str, float] = 1.0,
+    vo_variance_scale: ArrayLike | tuple[float, ...] | dict[str, float] = 1.0,
     gate_probability: float | ArrayLike = GATE_PROBABILITY,
 ) -> VioParams:
     """`VioParams` in natural units: IMU noise (densities `imu.ImuNoise`, or logs

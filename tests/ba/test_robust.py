@@ -38,8 +38,8 @@ def test_huber_and_cauchy_values():
     np.testing.assert_allclose(robust.cauchy(s, c).weight, 1 / (1 + np.array([1, 4, 9]) / 4))
 
 
-def test_bad_arguments():
+def test_bad_arguments(unchecked):
     with pytest.raises(ValueError, match="robust"):
         robust.get("tukey")
-    with pytest.raises(ValueError, match="scale"):
+    with unchecked(), pytest.raises(ValueError, match="scale"):
         robust.huber(S, jnp.ones(2))

@@ -94,7 +94,7 @@ def test_whole_laps_close_the_planar_loop(name):
     # velocity and yaw agree (the height bounce and roll/pitch have unrelated periods).
     pre = trajectories.PRESETS[name]
     per_lap = pre.duration / pre.laps
-    k = trajectories.kinematics(name, [0.0, per_lap, pre.duration])
+    k = trajectories.kinematics(name, np.array([0.0, per_lap, pre.duration]))
     p, v = np.asarray(k.positions), np.asarray(k.velocities)
     yaw = Rotation.from_quat(np.asarray(k.quaternions), scalar_first=True).as_euler("ZYX")[:, 0]
     for i in (1, 2):
@@ -116,6 +116,6 @@ def test_samples_do_not_depend_on_the_batch_or_its_chunking():
 
 def test_unknown_preset_is_refused():
     with pytest.raises(ValueError, match=r"unknown trajectory preset 'traj5'; valid: \['traj1'"):
-        trajectories.kinematics("traj5", [0.0])
+        trajectories.kinematics("traj5", np.zeros(1))
     with pytest.raises(ValueError, match="unknown trajectory preset 'loop'"):
         trajectories.default_duration("loop")

@@ -577,10 +577,10 @@ def test_traced_zero_quaternion_initial_state_is_flagged_on_every_step():
     assert not np.any(np.asarray(out.accepted))
 
 
-def test_initial_state_bad_sigmas_shape_is_input_error():
+def test_initial_state_bad_sigmas_shape_is_input_error(unchecked):
     from msjax.errors import InputError
 
     nominal = state.NominalState(jnp.zeros(3), jnp.zeros(3), jnp.array([1.0, 0, 0, 0]),
                                  jnp.zeros(3), jnp.zeros(3), jnp.array([0, 0, -9.81]))  # fmt: skip
-    with pytest.raises(InputError, match=r"sigmas must have shape \(18,\)"):
+    with unchecked(), pytest.raises(InputError, match=r"sigmas must have shape \(18,\)"):
         eskf.initial_state(nominal, jnp.ones(3))

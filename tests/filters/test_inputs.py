@@ -14,7 +14,7 @@ GYRO = np.zeros((6, 3))
 ACCEL = np.tile([0.0, 0.0, 9.81], (6, 1))
 
 
-def test_make_inputs_checks_timestamps_and_rows_at_the_boundary():
+def test_make_inputs_checks_timestamps_and_rows_at_the_boundary(unchecked):
     z, r = np.zeros((1, 3)), np.eye(3)[None]
     out = inputs.make_inputs(T, GYRO, ACCEL, step=np.array([2]), z=z, z_cov=r)
     assert out.dt.shape == (5,) and np.allclose(np.asarray(out.dt), 0.01)
@@ -25,20 +25,20 @@ def test_make_inputs_checks_timestamps_and_rows_at_the_boundary():
         (np.array([0.0, 0.01, 0.02, 0.015, 0.04, 0.05]), "decreasing at index 3"),
         (np.array([0.0, 0.01, np.nan, 0.03, 0.04, 0.05]), r"timestamps\[2\] is not finite"),
     ):
-        with pytest.raises(ValueError, match=message):
+        with unchecked(), pytest.raises(ValueError, match=message):
             inputs.make_inputs(bad, GYRO, ACCEL, measurement_dim=3)
-    with pytest.raises(ValueError, match="step 5 outside the 5 steps"):
+    with unchecked(), pytest.raises(ValueError, match="step 5 outside the 5 steps"):
         inputs.make_inputs(T, GYRO, ACCEL, step=np.array([5]), z=z, z_cov=r)
-    with pytest.raises(ValueError, match="step -1 outside"):
+    with unchecked(), pytest.raises(ValueError, match="step -1 outside"):
         inputs.make_inputs(T, GYRO, ACCEL, step=np.array([-1]), z=z, z_cov=r)
-    with pytest.raises(ValueError, match="two measurement rows at step 2"):
+    with unchecked(), pytest.raises(ValueError, match="two measurement rows at step 2"):
         inputs.make_inputs(T, GYRO, ACCEL, step=np.array([2, 2]), z=np.zeros((2, 3)),
                            z_cov=np.stack([np.eye(3)] * 2))  # fmt: skip
-    with pytest.raises(ValueError, match="gyro and accel"):
+    with unchecked(), pytest.raises(ValueError, match="gyro and accel"):
         inputs.make_inputs(T, GYRO[:4], ACCEL, measurement_dim=3)
-    with pytest.raises(ValueError, match="measurement_dim"):
+    with unchecked(), pytest.raises(ValueError, match="measurement_dim"):
         inputs.make_inputs(T, GYRO, ACCEL)
-    with pytest.raises(ValueError, match="z_cov"):
+    with unchecked(), pytest.raises(ValueError, match="z_cov"):
         inputs.make_inputs(T, GYRO, ACCEL, step=np.array([2]), z=z, z_cov=np.eye(2)[None])
 
 

@@ -248,17 +248,17 @@ def test_float32(fine):
     assert xs.position.dtype == jnp.float32 and xs.quaternion.dtype == jnp.float32
     # float32 rounding (eps 6e-8) accumulates over 3000 steps on positions of ~5 m: observed
     # 2.1e-4 m; 1e-2 m bounds it and still catches a wrong method or time convention.
-    assert float(jnp.linalg.norm(xs.position[-1] - k.positions[-1])) < 1e-2
+    assert float(np.linalg.norm(np.float64(xs.position[-1]) - k.positions[-1])) < 1e-2
 
 
-def test_bad_arguments():
+def test_bad_arguments(unchecked):
     x0 = state.make_state(jnp.zeros(3), jnp.array([1.0, 0, 0, 0]))
     z = jnp.zeros((5, 3))
     with pytest.raises(ValueError, match="method"):
         ins.integrate(x0, z, z, 0.01, method="rk45")
-    with pytest.raises(ValueError, match="accel"):
+    with unchecked(), pytest.raises(ValueError, match="accel"):
         ins.integrate(x0, z, jnp.zeros((4, 3)), 0.01)
-    with pytest.raises(ValueError, match="dt"):
+    with unchecked(), pytest.raises(ValueError, match="dt"):
         ins.integrate(x0, z, z, jnp.zeros(4))
     with pytest.raises(ValueError, match="vmap"):
         ins.integrate(jax.tree.map(lambda f: f[None], x0), z, z, 0.01)

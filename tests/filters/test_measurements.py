@@ -144,7 +144,7 @@ def test_relative_pose_is_the_pose_in_the_clone_frame(key):
                                atol=1e-15)
 
 
-def test_static_initialization(rng):
+def test_static_initialization(rng, unchecked):
     roll, pitch = 0.3, -0.2
     r_wb = Rotation.from_euler("ZYX", [0.0, pitch, roll])
     n = 400
@@ -163,7 +163,7 @@ def test_static_initialization(rng):
     q0, b0 = ms.static_initialization(np.zeros((5, 3)), np.zeros((5, 3)))
     np.testing.assert_array_equal(q0, [1.0, 0.0, 0.0, 0.0])
     assert np.all(np.isfinite(b0))
-    with pytest.raises(ValueError, match="gyro and accel"):
+    with unchecked(), pytest.raises(ValueError, match="gyro and accel"):
         ms.static_initialization(np.zeros((5, 3)), np.zeros((4, 3)))
 
 

@@ -271,6 +271,6 @@ def test_no_noise_gives_zero_covariance_and_same_deltas(rng):
         (np.zeros((5, 3)), np.zeros((5, 3)), np.ones(4), "dt"),
     ],
 )
-def test_bad_shapes_raise(gyro, accel, dt, match):
-    with pytest.raises(ValueError, match=match):
+def test_bad_shapes_raise(gyro, accel, dt, match, unchecked):
+    with unchecked(), pytest.raises(ValueError, match=match):
         preintegrate(gyro, accel, dt)

@@ -133,13 +133,13 @@ def test_constructors_and_vector():
     assert all(f.dtype == jnp.float32 and f.shape[0] == 2 for f in (*x32, *y32))
 
 
-def test_bad_shapes_raise():
+def test_bad_shapes_raise(unchecked):
     x = state.make_state(jnp.zeros(3), jnp.array([1.0, 0, 0, 0]))
-    with pytest.raises(ValueError, match="dx"):
+    with unchecked(), pytest.raises(ValueError, match="dx"):
         state.boxplus(x, jnp.zeros(17))
-    with pytest.raises(ValueError, match="x.quaternion"):
+    with unchecked(), pytest.raises(ValueError, match="x.quaternion"):
         state.boxminus(x._replace(quaternion=jnp.zeros(3)), x)
-    with pytest.raises(ValueError, match="vector"):
+    with unchecked(), pytest.raises(ValueError, match="vector"):
         state.from_vector(jnp.zeros(18))
 
 
@@ -148,11 +148,11 @@ def test_make_state_refuses_zero_or_nonfinite_quaternion():
 
     for q in ([0.0, 0.0, 0.0, 0.0], [1.0, np.nan, 0.0, 0.0]):
         with pytest.raises(InputError, match="quaternion_wb"):
-            state.make_state(np.zeros(3), q)
+            state.make_state(np.zeros(3), np.array(q))
     with pytest.raises(InputError, match=r"row 1"):
         state.make_state(np.zeros((2, 3)), np.array([[1.0, 0, 0, 0], [0.0, 0, 0, 0]]))
     # Any other nonzero quaternion is a rotation and is renormalised.
-    x = state.make_state(np.zeros(3), [2.0, 0.0, 0.0, 0.0])
+    x = state.make_state(np.zeros(3), np.array([2.0, 0.0, 0.0, 0.0]))
     np.testing.assert_array_equal(np.asarray(x.quaternion), [1, 0, 0, 0])
     # Traced: no exception, the NaN shows (never the identity).
     traced = jax.jit(lambda q: state.make_state(jnp.zeros(3), q).quaternion)(jnp.zeros(4))
@@ -162,7 +162,7 @@ def test_make_state_refuses_zero_or_nonfinite_quaternion():
 def test_check_nominal():
     from msjax.errors import InputError
 
-    x = state.make_state(np.zeros(3), [1.0, 0.0, 0.0, 0.0])
+    x = state.make_state(np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
     assert state.check_nominal(x) is x
     for bad in ([0.0, 0.0, 0.0, 0.0], [1.001, 0.0, 0.0, 0.0], [np.inf, 0.0, 0.0, 0.0]):
         with pytest.raises(InputError, match="nominal.quaternion"):

@@ -142,7 +142,7 @@ def test_gradients_match_finite_differences(rng, symmetric):
         np.testing.assert_allclose(np.sum(grad[k] * d), fd, rtol=1e-6, atol=1e-7)
 
 
-def test_float32_and_errors(rng):
+def test_float32_and_errors(rng, unchecked):
     src = rng.normal(size=(10, 3)).astype(np.float32)
     rot = np.asarray(so3.exp(jnp.array([0.4, 0.2, -0.7])), np.float32)
     dst = 2.0 * src @ rot.T + 1.0
@@ -151,7 +151,7 @@ def test_float32_and_errors(rng):
     # float32 rounding (eps 1.2e-7) through a 4x4 eigenproblem of O(1) numbers: ~1e-6.
     np.testing.assert_allclose(out.rotation, rot, atol=1e-5)
     np.testing.assert_allclose(out.scale, 2.0, rtol=1e-5)
-    with pytest.raises(ValueError, match="dst"):
+    with unchecked(), pytest.raises(ValueError, match="dst"):
         umeyama(src, dst[:, :2], with_scale=True)
-    with pytest.raises(ValueError, match="mask"):
+    with unchecked(), pytest.raises(ValueError, match="mask"):
         umeyama(src, dst, with_scale=True, mask=np.ones(3, bool))

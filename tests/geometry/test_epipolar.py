@@ -208,10 +208,10 @@ def test_eight_point_gradients_match_finite_differences(rng):
     np.testing.assert_allclose(ad, fd, rtol=1e-6, atol=1e-8)
 
 
-def test_structural_errors_name_the_argument():
-    with pytest.raises(ValueError, match="x2"):
+def test_structural_errors_name_the_argument(unchecked):
+    with unchecked(), pytest.raises(ValueError, match="x2"):
         epipolar.eight_point(np.zeros((8, 2)), np.zeros((8, 3)))
-    with pytest.raises(ValueError, match="mask"):
+    with unchecked(), pytest.raises(ValueError, match="mask"):
         epipolar.eight_point(np.zeros((8, 2)), np.zeros((8, 2)), mask=np.ones(7, bool))
-    with pytest.raises(ValueError, match="k2"):
+    with unchecked(), pytest.raises(ValueError, match="k2"):
         epipolar.fundamental_from_essential(np.eye(3), np.eye(3), np.eye(4))

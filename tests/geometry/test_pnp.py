@@ -206,12 +206,12 @@ def test_p3p_never_returns_negative_depths(rng):
     assert np.all(_pose_errors(sol, rot, t) > 1e-3)
 
 
-def test_p3p_shapes_and_float32(rng):
+def test_p3p_shapes_and_float32(rng, unchecked):
     for batch in [(), (1,), (3, 2)]:
         out = jax.eval_shape(p3p, jnp.zeros((*batch, 3, 3)), jnp.zeros((*batch, 3, 3)))
         assert out.rotation.shape == (*batch, 4, 3, 3)
         assert out.translation.shape == (*batch, 4, 3) and out.valid.shape == (*batch, 4)
-    with pytest.raises(ValueError, match="points_w"):
+    with unchecked(), pytest.raises(ValueError, match="points_w"):
         p3p(jnp.zeros((4, 3)), jnp.zeros((3, 3)))
     # float32: 1e-3 is ~1e4 float32 eps, the loss of a few digits on ill-conditioned problems;
     # a small fraction of random problems is too ill-conditioned for float32 and is rejected.

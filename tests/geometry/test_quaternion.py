@@ -178,10 +178,10 @@ def test_batch_shapes(rng, shape):
     assert quat.multiply(q, q).shape == (*shape, 4)
 
 
-def test_bad_shape_raises():
-    with pytest.raises(ValueError, match="q must have shape"):
+def test_bad_shape_raises(unchecked):
+    with unchecked(), pytest.raises(ValueError, match="q must have shape"):
         quat.to_matrix(jnp.zeros(3))
-    with pytest.raises(ValueError, match="rotvec must have shape"):
+    with unchecked(), pytest.raises(ValueError, match="rotvec must have shape"):
         quat.exp(jnp.zeros((2, 4)))
 
 
@@ -194,9 +194,11 @@ def test_float32(rng):
     _same_up_to_sign(quat.from_matrix(quat.to_matrix(q)), q, 1e-6)
 
 
-def test_wrong_shape_raises_input_error():
+def test_wrong_shape_raises_input_error(unchecked):
     # The library's boundary error (msjax.errors.InputError, a ValueError), naming the argument.
     from msjax.errors import InputError
 
-    with pytest.raises(InputError, match=r"q must have shape \(\.\.\., 4\), got \(3,\)"):
+    with unchecked(), pytest.raises(
+        InputError, match=r"q must have shape \(\.\.\., 4\), got \(3,\)"
+    ):
         quat.normalize(jnp.zeros(3))

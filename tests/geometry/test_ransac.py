@@ -212,10 +212,10 @@ def test_masks_too_few_points_degenerate_and_nan_inputs():
     assert np.mean((rot_deg[rows] < 0.5) & (trans_pct[rows] < 1.0)) > 0.99
 
 
-def test_argument_errors():
-    with pytest.raises(ValueError, match="pixels"):
+def test_argument_errors(unchecked):
+    with unchecked(), pytest.raises(ValueError, match="pixels"):
         pnp_ransac(jax.random.key(0), jnp.zeros((5, 3)), jnp.zeros((5, 3)), CAM, jnp.ones(5, bool))
-    with pytest.raises(ValueError, match="mask"):
+    with unchecked(), pytest.raises(ValueError, match="mask"):
         pnp_ransac(jax.random.key(0), jnp.zeros((5, 3)), jnp.zeros((5, 2)), CAM, jnp.ones(4, bool))
 
 

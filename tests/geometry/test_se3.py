@@ -165,7 +165,7 @@ def test_compose_covariance_matches_the_jacobians_by_jacfwd(rng):
     np.testing.assert_array_equal(got, tr(got))
 
 
-def test_boxminus_inverts_the_right_perturbation(rng):
+def test_boxminus_inverts_the_right_perturbation(rng, unchecked):
     """`(b ⊕ δ) ⊖ b = δ` for poses, and the pose-vector pair agrees with the Pose form."""
     n = 5
     rot = so3.exp(jnp.asarray(rng.normal(size=(n, 3))))
@@ -179,5 +179,5 @@ def test_boxminus_inverts_the_right_perturbation(rng):
     np.testing.assert_allclose(se3.vector_boxminus(za, zb), delta, rtol=0, atol=1e-12)
     np.testing.assert_allclose(za[:, 3:], so3.log(a.rotation), rtol=0, atol=1e-12)
     np.testing.assert_allclose(se3.vector_boxminus(za, zb), se3.boxminus(a, b), atol=1e-12)
-    with pytest.raises(ValueError, match="z"):
+    with unchecked(), pytest.raises(ValueError, match="z"):
         se3.vector_boxplus(jnp.zeros(5), jnp.zeros(6))

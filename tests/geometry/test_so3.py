@@ -76,10 +76,10 @@ def test_batch_shapes(rng, shape):
         assert jac(w).shape == (*shape, 3, 3)
 
 
-def test_bad_shape_raises():
-    with pytest.raises(ValueError, match="w must have shape"):
+def test_bad_shape_raises(unchecked):
+    with unchecked(), pytest.raises(ValueError, match="w must have shape"):
         so3.exp(jnp.zeros(4))
-    with pytest.raises(ValueError, match="r must have shape"):
+    with unchecked(), pytest.raises(ValueError, match="r must have shape"):
         so3.log(jnp.zeros((3, 4)))
 
 

@@ -212,12 +212,12 @@ def test_dlt_gradients_match_finite_differences(rng):
     )
 
 
-def test_structural_errors_name_the_argument():
-    with pytest.raises(ValueError, match="pixels"):
+def test_structural_errors_name_the_argument(unchecked):
+    with unchecked(), pytest.raises(ValueError, match="pixels"):
         triangulate_dlt(np.zeros((2, 3, 4)), np.zeros((3, 2)))
-    with pytest.raises(ValueError, match="projections"):
+    with unchecked(), pytest.raises(ValueError, match="projections"):
         triangulate_dlt(np.zeros((2, 3, 3)), np.zeros((2, 2)))
-    with pytest.raises(ValueError, match="mask"):
+    with unchecked(), pytest.raises(ValueError, match="mask"):
         triangulate_dlt(np.zeros((2, 3, 4)), np.zeros((2, 2)), mask=np.ones(3, bool))
-    with pytest.raises(ValueError, match="pixels_right"):
+    with unchecked(), pytest.raises(ValueError, match="pixels_right"):
         triangulate_stereo(RIG, np.zeros((4, 2)), np.zeros((4, 3)))

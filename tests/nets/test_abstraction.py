@@ -78,7 +78,7 @@ def test_stage_filters_select_the_right_leaves(key):
         np.testing.assert_array_equal(a, b)
 
 
-def test_bad_arguments(key):
+def test_bad_arguments(key, unchecked):
     with pytest.raises(ValueError, match="config"):
         ab.make("huge", key=key)
     with pytest.raises(ValueError, match="target"):
@@ -90,7 +90,7 @@ def test_bad_arguments(key):
     model, state = ab.make("small", key=key, resolution=RES)
     with pytest.raises(ValueError, match="stage"):
         ab.trainable(model, "all")
-    with pytest.raises(ValueError, match="stream_b"):
+    with unchecked(), pytest.raises(ValueError, match="stream_b"):
         model(jnp.zeros((2, 36, 48)), jnp.zeros((2, 36, 40)), jnp.zeros((10, 6)), state)
 
 

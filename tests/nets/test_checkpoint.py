@@ -7,7 +7,7 @@ import numpy as np
 import optax
 import pytest
 
-from msjax.nets import checkpoint
+from msjax.nets import checkpoint, train
 from tests.nets.helpers import make_tiny
 
 OPT = optax.adam(1e-3)
@@ -20,7 +20,7 @@ def trees():
     params = eqx.filter(model, eqx.is_inexact_array)
     grads = jax.tree.map(lambda x: jnp.full_like(x, 0.25), params)
     opt_state = OPT.init(params)
-    _, opt_state = OPT.update(grads, opt_state, params)
+    _, opt_state = train.optimizer_update(OPT, grads, opt_state, params)
     # Values that must survive bit for bit: a negative zero, a subnormal and NaN-free noise.
     w = np.asarray(model.head.weight).copy()
     w[0, 0], w[0, 1] = -0.0, np.float32(1e-42)

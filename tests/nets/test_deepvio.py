@@ -69,7 +69,7 @@ def test_faithful_head_imu_and_total(faithful):
     assert layers.count_params(faithful) == total == 1_536_948_197
 
 
-def test_imu_hidden_is_a_parameter(key):
+def test_imu_hidden_is_a_parameter(key, unchecked):
     # The thesis gives both 1000 and 100 (DESIGN.md §16).
     model, _ = eqx.filter_eval_shape(deepvio.make, "faithful", key=key, imu_hidden=100)
     assert all(c.hidden_size == 100 for c in model.imu_encoder.lstm.cells)
@@ -80,7 +80,7 @@ def test_imu_hidden_is_a_parameter(key):
         deepvio.make("medium", key=key)
     small, state = eqx.filter_eval_shape(deepvio.make, "small", key=key)
     frames = jnp.zeros((2, 48, 64))
-    with pytest.raises(ValueError, match="imu"):  # gyro only, no accelerometer
+    with unchecked(), pytest.raises(ValueError, match="imu"):  # gyro only, no accelerometer
         eqx.filter_eval_shape(
             lambda m, s: m(frames, frames, jnp.zeros((10, 3)), s, inference=True), small, state
         )

@@ -49,12 +49,12 @@ def test_fit_crops_and_pads():
     assert not padded[:, 3:, :].any() and not padded[:, :, 4:].any()
 
 
-def test_make_rejects_bad_arguments(key):
+def test_make_rejects_bad_arguments(key, unchecked):
     with pytest.raises(ValueError, match="config"):
         flow.make("huge", key=key)
     with pytest.raises(ValueError, match="overrides"):
         flow.make("small", key=key, width=3)
-    with pytest.raises(ValueError, match="modality"):
+    with unchecked(), pytest.raises(ValueError, match="modality"):
         eqx.filter_eval_shape(flow.make, "small", key=key, modality="radar")
     model, state = eqx.filter_eval_shape(flow.make, "small", key=key)
     with pytest.raises(ValueError, match="frames"):  # three channels instead of two frames

@@ -7,7 +7,7 @@ import numpy as np
 import optax
 import pytest
 
-from msjax.nets import data, fusion, layers, recipes
+from msjax.nets import data, fusion, layers, recipes, train
 from tests.nets.helpers import fusenet_count
 
 
@@ -62,8 +62,8 @@ def test_product_of_gaussians_matches_grid_density():
     np.testing.assert_allclose(float(jnp.exp(lv[0])), var, rtol=1e-8)
 
 
-def test_product_of_gaussians_rejects_mismatch():
-    with pytest.raises(ValueError, match="mu"):
+def test_product_of_gaussians_rejects_mismatch(unchecked):
+    with unchecked(), pytest.raises(ValueError, match="mu"):
         fusion.product_of_gaussians(np.zeros((2, 3)), np.zeros((2, 4)))
 
 
@@ -152,7 +152,8 @@ def test_fusenet_on_tno_beats_average_and_single_inputs(shared_data):
             return fusion.fusion_terms(m, state, v, t, key=key)
 
         (loss, (state, _)), grads = eqx.filter_value_and_grad(f, has_aux=True)(model)
-        updates, opt_state = opt.update(grads, opt_state, eqx.filter(model, eqx.is_inexact_array))
+        params = eqx.filter(model, eqx.is_inexact_array)
+        updates, opt_state = train.optimizer_update(opt, grads, opt_state, params)
         return eqx.apply_updates(model, updates), state, opt_state, loss
 
     rng = np.random.default_rng(0)

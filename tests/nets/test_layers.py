@@ -124,7 +124,7 @@ def test_lstm_stack_matches_reference(key):
                                np.asarray(ys[-1]), atol=1e-6)  # fmt: skip
 
 
-def test_lstm_stack_dropout_modes(key):
+def test_lstm_stack_dropout_modes(key, unchecked):
     stack, state = eqx.nn.make_with_state(layers.LSTMStack)(6, 8, 2, dropout=0.5, key=key)
     xs = np.random.default_rng(3).normal(size=(4, 6)).astype(np.float32)
     y_inf = _apply(stack, xs, state, None, True)[0]
@@ -132,13 +132,13 @@ def test_lstm_stack_dropout_modes(key):
     np.testing.assert_allclose(np.asarray(y_inf), _lstm_reference(stack.cells, xs)[-1], atol=1e-5)
     y_train = _apply(stack, xs, state, jax.random.key(4), False)[0]
     assert not np.allclose(np.asarray(y_train), np.asarray(y_inf))
-    with pytest.raises(ValueError, match="xs"):
+    with unchecked(), pytest.raises(ValueError, match="xs"):
         stack(xs[0], state, inference=True)
     with pytest.raises(ValueError, match="num_layers"):
         layers.LSTMStack(6, 8, 0, key=key)
 
 
-def test_mlp_shapes_and_dropout(key):
+def test_mlp_shapes_and_dropout(key, unchecked):
     mlp, state = eqx.nn.make_with_state(layers.MLP)(10, [16, 8], 6, dropout=0.5, key=key)
     x = jnp.linspace(-1.0, 1.0, 10)
     assert [(lay.in_features, lay.out_features) for lay in mlp.layers] == [
@@ -148,8 +148,8 @@ def test_mlp_shapes_and_dropout(key):
     ]
     y_inf, _ = _apply(mlp, x, state, None, True)
     assert y_inf.shape == (6,) and y_inf.dtype == jnp.float32
-    # Inference equals the plain Linear -> leaky ReLU chain.
-    ref = x
+    # Inference equals the plain Linear -> leaky ReLU chain (on the float32 input it casts to).
+    ref = x.astype(jnp.float32)
     for lay in mlp.layers[:-1]:
         ref = layers.leaky_relu(lay(ref))
     np.testing.assert_allclose(np.asarray(y_inf), np.asarray(mlp.layers[-1](ref)), atol=1e-6)
@@ -158,7 +158,7 @@ def test_mlp_shapes_and_dropout(key):
     assert not np.allclose(np.asarray(y1), np.asarray(y2))
     with pytest.raises(RuntimeError, match="key"):
         mlp(x, state)  # training with dropout needs a key
-    with pytest.raises(ValueError, match="flat"):
+    with unchecked(), pytest.raises(ValueError, match="flat"):
         mlp(x[None], state, inference=True)
 
 

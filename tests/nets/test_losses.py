@@ -41,7 +41,7 @@ def test_pose_loss_value_and_gradient(rng):
     np.testing.assert_allclose(g, np.concatenate([gt, gr], axis=1), atol=1e-6)
 
 
-def test_pose_loss_gradient_at_zero_error():
+def test_pose_loss_gradient_at_zero_error(unchecked):
     target = jnp.array([[0.1, -0.2, 0.3, 0.01, 0.0, -0.02]], jnp.float32)
     # Exactly zero error in the translation, nonzero in rotation, and both zero.
     half = target.at[0, 3].add(0.5)
@@ -53,7 +53,7 @@ def test_pose_loss_gradient_at_zero_error():
     np.testing.assert_allclose(np.asarray(g_half[0]), [0, 0, 0, 2.0, 0, 0], atol=1e-7)
     et, er = losses.vector_errors(half, target)
     np.testing.assert_allclose([float(et[0]), float(er[0])], [0.0, 0.5], atol=1e-7)
-    with pytest.raises(ValueError, match="pred and target"):
+    with unchecked(), pytest.raises(ValueError, match="pred and target"):
         losses.pose_loss(jnp.zeros((2, 6)), jnp.zeros((2, 3)), 2.0)
 
 
@@ -154,12 +154,12 @@ def test_ssim_gradient_matches_finite_difference(rng):
     np.testing.assert_allclose(float(jnp.sum(g * v)), float(fd), rtol=2e-2)
 
 
-def test_ssim_bad_arguments():
+def test_ssim_bad_arguments(unchecked):
     with pytest.raises(ValueError, match="window"):
         losses.ssim(jnp.zeros((5, 5)), jnp.zeros((5, 5)), window=7)
     with pytest.raises(ValueError, match="window"):
         losses.ssim(jnp.zeros((8, 8)), jnp.zeros((8, 8)), window=4)
-    with pytest.raises(ValueError, match="same shape"):
+    with unchecked(), pytest.raises(ValueError, match="same shape"):
         losses.ssim(jnp.zeros((8, 8)), jnp.zeros((8, 9)))
     with pytest.raises(ValueError, match="data_range"):
         losses.ssim(jnp.zeros((8, 8)), jnp.zeros((8, 8)), data_range=0.0)
@@ -182,7 +182,7 @@ def test_balanced_bce_matches_hed_formula(rng):
     assert np.isfinite(full) and full > 0
 
 
-def test_balanced_bce_stable_and_degenerate():
+def test_balanced_bce_stable_and_degenerate(unchecked):
     labels = jnp.array([[True, False], [False, False]])
     huge = jnp.array([[100.0, -100.0], [-100.0, -100.0]])
     # Confident and right: loss ~ exp(-100), finite, gradient finite.
@@ -196,7 +196,7 @@ def test_balanced_bce_stable_and_degenerate():
     none = jnp.zeros((2, 2), bool)
     assert float(_bce(huge, labels, none)) == 0.0
     assert _finite(_bce_grad(huge, labels, none))
-    with pytest.raises(ValueError, match="mask"):
+    with unchecked(), pytest.raises(ValueError, match="mask"):
         losses.balanced_bce(huge, labels, jnp.ones((2,), bool))
 
 
@@ -238,7 +238,7 @@ def test_endpoint_error_masked(rng):
     np.testing.assert_allclose(float(losses.endpoint_error(pred, flow)), err.mean(), rtol=1e-6)
 
 
-def test_endpoint_error_degenerate():
+def test_endpoint_error_degenerate(unchecked):
     flow = jnp.ones((2, 3, 3))
     none = jnp.zeros((3, 3), bool)
     epe = _epe
@@ -246,9 +246,9 @@ def test_endpoint_error_degenerate():
     assert float(value) == 0.0 and _finite(g) and not np.any(np.asarray(g))
     value, g = epe(flow, flow, jnp.ones((3, 3), bool))
     assert float(value) == 0.0 and _finite(g)
-    with pytest.raises(ValueError, match="valid"):
+    with unchecked(), pytest.raises(ValueError, match="valid"):
         losses.endpoint_error(flow, flow, jnp.ones((2, 3, 3), bool))
-    with pytest.raises(ValueError, match="flow"):
+    with unchecked(), pytest.raises(ValueError, match="flow"):
         losses.endpoint_error(jnp.ones((3, 3, 3)), jnp.ones((3, 3, 3)))
 
 

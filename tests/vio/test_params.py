@@ -50,9 +50,11 @@ def test_make_builds_every_leaf_and_replace_converts():
         ({"gate_probability": 1.0}, "gate_probability must be in (0, 1)"),
     ],
 )
-def test_values_out_of_range_are_refused(change, words):
+def test_values_out_of_range_are_refused(change, words, unchecked):
     p = vp.make(imu.MTI_G_710, (0.1,) * 6)
-    with pytest.raises(ValueError, match=words.replace("(", r"\(").replace(")", r"\)")):
+    # The wrong shape breaks the annotation: the test checks the library's own message.
+    match = words.replace("(", r"\(").replace(")", r"\)")
+    with unchecked(), pytest.raises(ValueError, match=match):
         p.replace(**change)
     with pytest.raises(ValueError, match="unknown modalities"):
         vp.make(imu.MTI_G_710, (0.1,) * 6, vo_variance_scale={"infrared": 2.0})
