@@ -134,7 +134,10 @@ def _solve_jaxopt(fn, y0, args, *, max_steps, rtol, atol):
         jit=True,
     )
     del rtol  # jaxopt has no relative tolerance on δ (δ is ~0 here anyway)
-    value, state = lm.run(y0, args)
+    # jaxopt (0.8.5) mixes bool and float inside LM, which strict dtype promotion refuses;
+    # standard promotion is what it was written for (results unchanged).
+    with jax.numpy_dtype_promotion("standard"):
+        value, state = lm.run(y0, args)
     steps = jnp.asarray(state.iter_num)
     result = optx.RESULTS.where(
         steps < max_steps,

@@ -242,12 +242,17 @@ def _fit(params0, batch, fn, steps, learning_rate, model, optimizer):
             p, state = carry
             if optimizer == "adam":
                 value, grad = jax.value_and_grad(f)(p)
-                updates, state = opt.update(grad, state, p)
+                # optax (0.2.9) is not clean under strict dtype promotion (Adam's
+                # `decay ** count`, L-BFGS's int64/int32 counters): its update runs under
+                # standard promotion, what it was written for (`nets.train.optimizer_update`).
+                with jax.numpy_dtype_promotion("standard"):
+                    updates, state = opt.update(grad, state, p)
             else:
                 value, grad = value_and_grad(p, state=state)
-                updates, state = opt.update(
-                    grad, state, p, value=value, grad=grad, value_fn=f
-                )
+                with jax.numpy_dtype_promotion("standard"):
+                    updates, state = opt.update(
+                        grad, state, p, value=value, grad=grad, value_fn=f
+                    )
             return (optax.apply_updates(p, updates), state), (value, _vector(p))
 
         (p, _), (values, history) = lax.scan(step, (p0, opt.init(p0)), None, length=steps)
