@@ -131,6 +131,56 @@ class MotionEstimate(NamedTuple):
     status: Int[Array, ""]
 
 
+def refine_motion(
+    pose0: se3.Pose,
+    inliers: Bool[ArrayLike, " n"],
+    points_k: Float[ArrayLike, "n 3"],
+    pixels_k1: Float[ArrayLike, "n 2"],
+    mask: Bool[ArrayLike, " n"],
+    camera: PinholeCamera,
+    *,
+    pixels_right_k1: Float[ArrayLike, "n 2"] | None = None,
+    mask_right: Bool[ArrayLike, " n"] | None = None,
+    baseline: Float[ArrayLike, ""] | None = None,
+    robust: str | None = "huber",
+    scale: Float[ArrayLike, ""] = 1.0,
+    disparity_sigma: Float[ArrayLike, ""] | None = None,
+) -> tuple[se3.Pose, Float[Array, "6 6"], motion_only.BAResult]:
+    """The BA half of `estimate_motion`: motion-only (stereo) BA from a RANSAC pose on its
+    inliers, as the camera motion `T_{k,k+1}` and its covariance (module note).
+
+    `estimate_motion` calls it after `pnp_ransac`; `msjax.vio.graph` calls it with the RANSAC
+    pose and inlier set held fixed, so gradients w.r.t. the points and pixels flow through BA
+    (`optimistix.ImplicitAdjoint`). Arguments as in `estimate_motion`. Returns `(motion,
+    covariance, ba_result)`; no status handling (the caller's).
+    """
+    pk = jnp.asarray(points_k)
+    px = jnp.asarray(pixels_k1)
+    dtype = jnp.result_type(pk, px, float)
+    pk, px = pk.astype(dtype), px.astype(dtype)
+    m = jnp.asarray(mask, bool)
+    inl = jnp.asarray(inliers, bool)
+    depth_sigma = None
+    if disparity_sigma is not None:
+        focal_base = jnp.asarray(camera.fx, dtype) * jnp.asarray(baseline, dtype)
+        depth_sigma = jnp.asarray(disparity_sigma, dtype) * pk[:, 2] / focal_base
+    if pixels_right_k1 is not None:
+        pr = jnp.asarray(pixels_right_k1, dtype)
+        mr = m if mask_right is None else jnp.asarray(mask_right, bool) & m
+        obs = jnp.stack([px[:, 0], pr[:, 0], px[:, 1]], axis=-1)
+        ba = motion_only.solve(
+            pose0, pk, obs, inl, camera, stereo=True, baseline=baseline,
+            mask_right=mr & inl, robust=robust, scale=scale, depth_sigma=depth_sigma,
+        )  # fmt: skip
+    else:
+        ba = motion_only.solve(pose0, pk, px, inl, camera, robust=robust, scale=scale,
+                               depth_sigma=depth_sigma)  # fmt: skip
+    motion = se3.inverse(ba.pose)
+    ad = se3.adjoint(ba.pose)
+    cov = ad @ ba.covariance @ ad.T
+    return motion, 0.5 * (cov + cov.T), ba
+
+
 @functools.partial(jax.jit, static_argnames=("num_hypotheses", "robust"))
 def estimate_motion(
     key: PRNGKeyArray,
@@ -195,33 +245,16 @@ def estimate_motion(
 
     if disparity_sigma is not None and baseline is None:
         raise ValueError("baseline is required with disparity_sigma")
-    depth_sigma = None
-    if disparity_sigma is not None:
-        focal_base = jnp.asarray(camera.fx, dtype) * jnp.asarray(baseline, dtype)
-        depth_sigma = jnp.asarray(disparity_sigma, dtype) * pk[:, 2] / focal_base
-
+    if pixels_right_k1 is not None and jnp.shape(pixels_right_k1) != (n, 2):
+        raise ValueError(f"pixels_right_k1 must be ({n}, 2), got {jnp.shape(pixels_right_k1)}")
     rs = pnp_ransac(
         key, pk, px, camera, m, num_hypotheses=num_hypotheses, threshold_px=threshold_px
     )
-    inl = rs.inliers
-    if stereo:
-        pr = jnp.asarray(pixels_right_k1, dtype)
-        if pr.shape != (n, 2):
-            raise ValueError(f"pixels_right_k1 must be ({n}, 2), got {pr.shape}")
-        mr = m if mask_right is None else jnp.asarray(mask_right, bool) & m
-        obs = jnp.stack([px[:, 0], pr[:, 0], px[:, 1]], axis=-1)
-        ba = motion_only.solve(
-            rs.pose, pk, obs, inl, camera, stereo=True, baseline=baseline,
-            mask_right=mr & inl, robust=robust, scale=scale, depth_sigma=depth_sigma,
-        )  # fmt: skip
-    else:
-        ba = motion_only.solve(rs.pose, pk, px, inl, camera, robust=robust, scale=scale,
-                               depth_sigma=depth_sigma)  # fmt: skip
-
-    motion = se3.inverse(ba.pose)
-    ad = se3.adjoint(ba.pose)
-    cov = ad @ ba.covariance @ ad.T
-    cov = 0.5 * (cov + cov.T)
+    motion, cov, ba = refine_motion(
+        rs.pose, rs.inliers, pk, px, m, camera, pixels_right_k1=pixels_right_k1,
+        mask_right=mask_right, baseline=baseline, robust=robust, scale=scale,
+        disparity_sigma=disparity_sigma,
+    )  # fmt: skip
 
     ok_prior = jnp.asarray(True)
     if max_speed is not None:

@@ -16,7 +16,7 @@ import dataclasses
 import os
 import time
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -37,7 +37,10 @@ from msjax.vio.gyro_check import (
 from msjax.vio.stereo_vo import VoOptions
 from msjax.vision.frontend import FrontendOptions
 
-__all__ = ["MIN_INLIERS", "visual_measurements"]
+__all__ = [
+    "MIN_INLIERS", "FrontendArrays", "backend_measurements", "frontend_arrays",
+    "frontend_outputs", "pair_keys", "resolved_vo_options", "visual_measurements",
+]
 
 MIN_INLIERS = 20
 """A VO motion from fewer BA inliers is not used (counted as `few_inliers`): with ~10 inliers the
@@ -114,7 +117,7 @@ def _run_backend(
     return tuple(np.concatenate([o[i] for o in outs])[:m] for i in range(4))
 
 
-def _frontend_outputs(
+def frontend_outputs(
     seq: Sequence, config: str, num_frames: int, options: FrontendOptions, workers: int | None,
     progress: bool,
 ):
@@ -197,7 +200,7 @@ def visual_measurements(
         vo_options: the back-end's `stereo_vo.VoOptions` (threshold, priors, ...), or a mapping
             of its fields; None: the defaults.
         min_inliers: fewer BA inliers than this and the pair is not measured (`MIN_INLIERS`).
-        workers: front-end threads (`_frontend_outputs`); None: one per CPU core, at most 4.
+        workers: front-end threads (`frontend_outputs`); None: one per CPU core, at most 4.
         gyro_check: with an IMU in `seq`, the configuration is not measured at all (every pair
             `inconsistent_with_gyro`) when its `gyro_consistency` exceeds this
             (`GYRO_CONSISTENCY`); None: no check.
@@ -205,33 +208,120 @@ def visual_measurements(
     Returns:
         `VisualMeasurements` in the body frame.
     """
+    arrays = frontend_arrays(
+        seq, config, num_frames, frontend_options=frontend_options, workers=workers,
+        progress=progress,
+    )  # fmt: skip
+    return backend_measurements(
+        seq, config, arrays, seed=seed, vo_options=vo_options, min_inliers=min_inliers,
+        gyro_check=gyro_check,
+    )  # fmt: skip
+
+
+class FrontendArrays(NamedTuple):
+    """The front-end's output over the N - 1 frame pairs of one configuration, stacked.
+
+    Attributes:
+        points, pixels, pixels_right: (N-1, C, 3|2|2) as in `vision.FrontendOutput`.
+        mask, mask_right: (N-1, C) bool; a pair whose front-end failed is fully masked.
+        status: (N-1,) int `vision.FrontendStatus` codes.
+        camera: the rectified reference camera (numpy float64 fields).
+        baseline: metres, of the reference pair.
+        body_from_camera: `T_bc` of the rectified reference camera.
+        seconds: wall time of the front-end.
+    """
+
+    points: np.ndarray
+    pixels: np.ndarray
+    pixels_right: np.ndarray
+    mask: np.ndarray
+    mask_right: np.ndarray
+    status: np.ndarray
+    camera: Any
+    baseline: float
+    body_from_camera: se3.Pose
+    seconds: float
+
+
+def frontend_arrays(
+    seq: Sequence,
+    config: "str | configs.CameraConfig",
+    num_frames: int,
+    *,
+    frontend_options: "FrontendOptions | Mapping[str, Any] | None" = None,
+    workers: int | None = None,
+    progress: bool = True,
+) -> FrontendArrays:
+    """The front-end of a measuring configuration over the first `num_frames` frames, stacked
+    (`frontend_outputs` on `workers` threads). Arguments as in `visual_measurements`."""
     cfg = configs.get(config)
     if cfg.frontend is None:
         raise ValueError(f"{cfg.name} is a composition: measure each of its parts")
-    reference = cfg.reference_camera(seq)
     t0 = time.perf_counter()
     fe_options = FrontendOptions.of(frontend_options)
-    fe, outs = _frontend_outputs(seq, cfg.frontend, num_frames, fe_options, workers, progress)
-    t1 = time.perf_counter()
+    fe, outs = frontend_outputs(seq, cfg.frontend, num_frames, fe_options, workers, progress)
     stack = {f: np.stack([np.asarray(getattr(o, f)) for o in outs])
              for f in ("points", "pixels", "pixels_right", "mask", "mask_right")}  # fmt: skip
     fe_status = np.asarray([int(o.status) for o in outs])
-    opts = VoOptions.of(vo_options)
-    if opts.dt is None and (opts.max_speed is not None or opts.max_rate is not None):
-        times = np.asarray(seq.cameras[reference].timestamps)
-        opts = opts.replace(dt=float(np.median(np.diff(times[:num_frames]))))
-    keys = jax.random.split(jax.random.key(seed), num_frames - 1)
     good = (fe_status == 0)[:, None]
     stack["mask"] = stack["mask"] & good
     stack["mask_right"] = stack["mask_right"] & stack["mask"]
     camera = type(fe.camera)(*(np.asarray(v, np.float64) for v in fe.camera))
+    return FrontendArrays(
+        stack["points"], stack["pixels"], stack["pixels_right"], stack["mask"],
+        stack["mask_right"], fe_status, camera, float(fe.baseline), fe.body_from_camera,
+        time.perf_counter() - t0,
+    )  # fmt: skip
+
+
+def resolved_vo_options(
+    seq: Sequence,
+    config: "str | configs.CameraConfig",
+    num_frames: int,
+    vo_options: "VoOptions | Mapping[str, Any] | None",
+) -> VoOptions:
+    """`VoOptions.of(vo_options)`, its prior interval `dt` (when a prior needs one and none is
+    given) the median frame interval of the configuration's reference camera."""
+    opts = VoOptions.of(vo_options)
+    if opts.dt is None and (opts.max_speed is not None or opts.max_rate is not None):
+        reference = configs.get(config).reference_camera(seq)
+        times = np.asarray(seq.cameras[reference].timestamps)
+        opts = opts.replace(dt=float(np.median(np.diff(times[:num_frames]))))
+    return opts
+
+
+def pair_keys(seed: int, pairs: int):
+    """The RANSAC key of each frame pair: `jax.random.key(seed)` split `pairs` ways."""
+    return jax.random.split(jax.random.key(seed), pairs)
+
+
+def backend_measurements(
+    seq: Sequence,
+    config: "str | configs.CameraConfig",
+    arrays: FrontendArrays,
+    *,
+    seed: int = 0,
+    vo_options: "VoOptions | Mapping[str, Any] | None" = None,
+    min_inliers: int = MIN_INLIERS,
+    gyro_check: float | None = GYRO_CONSISTENCY,
+) -> VisualMeasurements:
+    """The VO back-end over the stacked front-end output (`frontend_arrays`), batched, as the
+    body's measurements, the pairs not measured marked (module note). Arguments as in
+    `visual_measurements`."""
+    t1 = time.perf_counter()
+    num_frames = arrays.status.shape[0] + 1
+    reference = configs.get(config).reference_camera(seq)
+    opts = resolved_vo_options(seq, config, num_frames, vo_options)
+    stack = {f: getattr(arrays, f)
+             for f in ("points", "pixels", "pixels_right", "mask", "mask_right")}  # fmt: skip
+    fe_status = arrays.status
     z, z_cov, inliers, vo_status = _run_backend(
         opts,
-        keys,
+        pair_keys(seed, num_frames - 1),
         stack,
-        camera,
-        np.asarray(float(fe.baseline)),
-        fe.body_from_camera,
+        arrays.camera,
+        np.asarray(arrays.baseline),
+        arrays.body_from_camera,
     )
     finite = np.all(np.isfinite(z), axis=1) & np.all(np.isfinite(z_cov), axis=(1, 2))
     ok = (fe_status == 0) & (vo_status == 0) & finite & (inliers >= min_inliers)
@@ -248,5 +338,5 @@ def visual_measurements(
     t2 = time.perf_counter()
     return VisualMeasurements(
         z, z_cov, ok, fe_status, vo_status, inliers,
-        {"frontend_s": t1 - t0, "backend_s": t2 - t1}, consistency,
+        {"frontend_s": arrays.seconds, "backend_s": t2 - t1}, consistency,
     )  # fmt: skip

@@ -218,15 +218,15 @@ def test_threaded_frontend_equals_sequential(plane, config):
     from msjax.vio import vo_runner
 
     n = len(plane.cameras["visible_left"].timestamps)
-    _, seq_out = vo_runner._frontend_outputs(plane, config, n, FrontendOptions(), 1, False)
-    _, par_out = vo_runner._frontend_outputs(plane, config, n, FrontendOptions(), 2, False)
+    _, seq_out = vo_runner.frontend_outputs(plane, config, n, FrontendOptions(), 1, False)
+    _, par_out = vo_runner.frontend_outputs(plane, config, n, FrontendOptions(), 2, False)
     assert len(seq_out) == len(par_out) == n - 1
     for a, b in zip(seq_out, par_out, strict=True):
         assert a.status == b.status and a.counts == b.counts
         for f in ("points", "pixels", "pixels_right", "mask", "mask_right"):
             np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
     with pytest.raises(ValueError, match="workers"):
-        vo_runner._frontend_outputs(plane, config, n, FrontendOptions(), 0, False)
+        vo_runner.frontend_outputs(plane, config, n, FrontendOptions(), 0, False)
 
 
 def test_frontend_options_are_validated_and_override():
