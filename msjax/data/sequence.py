@@ -151,14 +151,10 @@ class CameraStream:
     """One camera: calibration, frame timestamps and lazily loaded images.
 
     Attributes:
-        name: e.g. "cam0", "visible_left", "thermal_right".
-        modality: "visible" or "thermal".
-        camera: pinhole intrinsics (of the images as stored).
-        resolution: (width, height) in pixels.
-        body_from_camera: `T_bc`, camera to body (IMU) frame.
+        name, modality, camera, resolution, body_from_camera, distortion: the calibration, as
+            in `msjax.data.calibration.CameraCalibration` (`calibration` gives it alone).
         timestamps: (n,) seconds.
         images: (n) frames; uint8 for visible, uint8 or uint16 for thermal.
-        distortion: radial-tangential coefficients `[k1, k2, p1, p2]` (zeros if rectified).
     """
 
     name: str

@@ -6,6 +6,7 @@ Imports geometry, ba, filters, vision and data (STYLE.md "Layout"); DESIGN.md §
 from msjax.vio import (
     body_motion,
     configs,
+    graph,
     gyro_check,
     params,
     pipeline,
@@ -29,6 +30,7 @@ __all__ = [
     "estimate_motion",
     "gyro_check",
     "configs",
+    "graph",
     "params",
     "pipeline",
     "run_sequence",

@@ -1,0 +1,339 @@
+"""One differentiable graph: parameters → motion-only BA → body measurement and its noise → ESKF
+→ trajectory and loss (DESIGN.md §12).
+
+`prepare_batch(seq, config)` runs what is not differentiable once: the OpenCV front-end
+(correspondences), RANSAC (its pose and inlier set, then held fixed) and the decision of which
+frame pairs measure (front-end, VO and gyro checks, as `msjax run` decides them), and stores
+them with the IMU samples and the ground truth as static-shape arrays, a `VioBatch`.
+`estimate(params, batch)` is pure and jit-able: per frame pair and modality, motion-only BA from
+the RANSAC pose (`stereo_vo.refine_motion`; optimistix Levenberg-Marquardt, gradients by
+`ImplicitAdjoint`) → the camera motion and its BA covariance → the body's `RelativePose`
+measurement (`body_motion.body_measurement`) → the measurement-noise model → the filter's inputs
+(`filters.inputs.scatter`) → the ESKF (`eskf.run`) → poses at the frame times. `loss(params,
+batch, kind)` reduces an `Estimate` to a scalar: "ate" (RMS position error after the SE(3)
+alignment `geometry.alignment.umeyama`, differentiable), "rpe" (RMS error of the frame-to-frame
+translations), "nll" (the innovation negative log-likelihood, no ground truth needed) or a
+weighted sum `{"ate": 1.0, "nll": 0.01}`.
+
+Everything the parameters reach is differentiable: the IMU noise, the initial standard
+deviations, the VO variance scale per modality and the gate's probability (the gate decision
+itself is a step), and the pixel and point observations through BA. At the default parameters
+`estimate` gives `msjax run`'s EKF trajectory (tested). Batches of equal shapes stack
+(`stack`) for `jax.vmap(estimate, in_axes=(None, 0))`.
+"""
+
+from collections.abc import Mapping
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from msjax.data.sequence import Sequence
+from msjax.filters import error_state, eskf, measurements
+from msjax.filters import inputs as inputs_module
+from msjax.filters.error_state import initial_state
+from msjax.filters.gate import chi2_ppf
+from msjax.filters.state import NominalState
+from msjax.geometry import se3
+from msjax.geometry.alignment import umeyama
+from msjax.geometry.camera import PinholeCamera
+from msjax.geometry.ransac import pnp_ransac
+from msjax.vio import configs
+from msjax.vio.body_motion import body_measurement
+from msjax.vio.frames import initial_nominal, prepare
+from msjax.vio.params import VioParams
+from msjax.vio.stereo_vo import refine_motion
+from msjax.vio.vo_runner import (
+    MIN_INLIERS,
+    backend_measurements,
+    frontend_arrays,
+    pair_keys,
+    resolved_vo_options,
+)
+
+LOSSES = ("ate", "rpe", "nll")
+
+UNMEASURED_VARIANCE = 1e6
+"""Covariance (m², rad²) of a pair that does not measure (never used: its row is masked)."""
+
+
+class PairArrays(eqx.Module):
+    """One measuring configuration's correspondences over P frame pairs, capacity C.
+
+    Attributes:
+        points: (P, C, 3) points in the rectified reference camera at k, metres.
+        pixels, pixels_right: (P, C, 2) their rectified left and right pixels at k + 1.
+        mask, mask_right: (P, C) bool.
+        inliers: (P, C) bool, the RANSAC inlier set (held fixed).
+        pose0: the RANSAC pose `T_{k+1,k}` per pair (rotation (P, 3, 3), translation (P, 3)).
+        measured: (P,) bool, whether the pair measures (as `msjax run` decides).
+        camera: the rectified reference camera (scalars); baseline: metres.
+        body_from_camera: `T_bc` of that camera.
+        modality: the configuration's name, "visible", "thermal", "multispectral" or "fourway"
+            (static: which VO variance scale of `VioParams` applies).
+        robust, scale, disparity_sigma: BA's kernel, pixel scale and disparity noise
+            (`stereo_vo.VoOptions`; static).
+    """
+
+    points: Float[Array, "p c 3"]
+    pixels: Float[Array, "p c 2"]
+    pixels_right: Float[Array, "p c 2"]
+    mask: Bool[Array, "p c"]
+    mask_right: Bool[Array, "p c"]
+    inliers: Bool[Array, "p c"]
+    pose0: se3.Pose
+    measured: Bool[Array, " p"]
+    camera: PinholeCamera
+    baseline: Float[Array, ""]
+    body_from_camera: se3.Pose
+    modality: str = eqx.field(static=True)
+    robust: str | None = eqx.field(static=True)
+    scale: float = eqx.field(static=True)
+    disparity_sigma: float | None = eqx.field(static=True)
+
+
+class VioBatch(eqx.Module):
+    """One sequence as static-shape arrays (module note); `stack` makes a batch of them.
+
+    Attributes:
+        dt, gyro, accel: (n,) s, (n, 3) rad/s, (n, 3) m/s²: the IMU steps from frame 0.
+        steps: (P,) int, the IMU step after which frame j + 1 is reached.
+        slots: one `PairArrays` per measuring part of the configuration (two for "union").
+        nominal0: the filter's start, the ground-truth state of frame 0 with zero biases.
+        groundtruth_positions: (N, 3) and groundtruth_quaternions: (N, 4) at the frame times.
+        times: (N,) frame timestamps, s.
+    """
+
+    dt: Float[Array, " n"]
+    gyro: Float[Array, "n 3"]
+    accel: Float[Array, "n 3"]
+    steps: Int[Array, " p"]
+    slots: tuple[PairArrays, ...]
+    nominal0: NominalState
+    groundtruth_positions: Float[Array, "N 3"]
+    groundtruth_quaternions: Float[Array, "N 4"]
+    times: Float[Array, " N"]
+
+
+class Estimate(NamedTuple):
+    """What `estimate` returns.
+
+    Attributes:
+        positions: (N, 3) and quaternions: (N, 4) the body poses at the frame times.
+        pose_covariance: (N, 6, 6) covariance of `[δp, δθ]` at the frame times.
+        measurements: (P, S, 6) the body measurements z per pair and slot, and
+        measurement_covariance: (P, S, 6, 6) their covariance after the noise model.
+        nis, log_det: (P, S) of each row's innovation (0 where not used).
+        accepted: (P, S) bool, the rows the filter used.
+        measured: (P, S) bool, the rows given to the filter.
+        status: (n,) int `eskf.FilterStatus` flags per IMU step.
+    """
+
+    positions: Float[Array, "N 3"]
+    quaternions: Float[Array, "N 4"]
+    pose_covariance: Float[Array, "N 6 6"]
+    measurements: Float[Array, "p s 6"]
+    measurement_covariance: Float[Array, "p s 6 6"]
+    nis: Float[Array, "p s"]
+    log_det: Float[Array, "p s"]
+    accepted: Bool[Array, "p s"]
+    measured: Bool[Array, "p s"]
+    status: Int[Array, " n"]
+
+
+def _pair_measurement(slot: PairArrays, j: Array) -> tuple[Array, Array]:
+    """BA of pair j from its RANSAC pose, as the body measurement (z, R) before the noise."""
+    pose0 = se3.Pose(slot.pose0.rotation[j], slot.pose0.translation[j])
+    motion, cov, _ = refine_motion(
+        pose0, slot.inliers[j], slot.points[j], slot.pixels[j], slot.mask[j], slot.camera,
+        pixels_right_k1=slot.pixels_right[j], mask_right=slot.mask_right[j],
+        baseline=slot.baseline, robust=slot.robust, scale=slot.scale,
+        disparity_sigma=slot.disparity_sigma,
+    )  # fmt: skip
+    return body_measurement(motion, cov, slot.body_from_camera)
+
+
+def slot_measurements(params: VioParams, slot: PairArrays) -> tuple[Array, Array]:
+    """The body measurements (P, 6) and their covariances (P, 6, 6) of one slot: BA per pair
+    (a sequential `lax.map`, faster than `vmap` on CPU for while loops), the unmeasured pairs
+    replaced by zeros and `UNMEASURED_VARIANCE`, the covariance times the modality's
+    `params.vo_variance_scale` factor (1 by default: the BA Hessian, the thesis's choice)."""
+    num_pairs = slot.measured.shape[0]
+    z, r = jax.lax.map(lambda j: _pair_measurement(slot, j), jnp.arange(num_pairs))
+    ok = slot.measured
+    # Unmeasured pairs: their BA ran on whatever the pair had (maybe nothing); `where` keeps
+    # their values and gradients out.
+    z = jnp.where(ok[:, None], z, 0.0)
+    eye = jnp.eye(6, dtype=r.dtype)
+    r = jnp.where(ok[:, None, None], r * params.vo_scale(slot.modality), UNMEASURED_VARIANCE * eye)
+    return z, r
+
+
+def estimate(params: VioParams, batch: VioBatch) -> Estimate:
+    """The ESKF trajectory of `batch` under `params` (module note). Pure, jit- and vmap-able."""
+    zs, rs = zip(*(slot_measurements(params, s) for s in batch.slots), strict=True)
+    z, z_cov = jnp.stack(zs, axis=1), jnp.stack(rs, axis=1)
+    measured = jnp.stack([s.measured for s in batch.slots], axis=1)
+    inputs = inputs_module.scatter(
+        batch.dt, batch.gyro, batch.accel, batch.steps, z, z_cov, measured, True
+    )
+    sigma = params.initial_sigma()
+    initial = initial_state(batch.nominal0, jnp.repeat(sigma, 3))
+    gate = chi2_ppf(params.gate_probability, 6.0)
+    out = eskf.run(params.imu_noise, inputs, initial, model=measurements.RelativePose(),
+                   gate=gate)  # fmt: skip
+    steps = batch.steps
+    pos = jnp.concatenate([initial.nominal.position[None], out.states.position[steps]])
+    quat = jnp.concatenate([initial.nominal.quaternion[None], out.states.quaternion[steps]])
+    pose = np.r_[error_state.P, error_state.TH]
+    cov0 = initial.covariance[pose][:, pose]
+    pose_cov = jnp.concatenate([cov0[None], out.pose_covariance[steps]])
+    return Estimate(
+        pos, quat, pose_cov, z, z_cov, out.nis[steps], out.log_det[steps],
+        out.accepted[steps], measured, out.status,
+    )  # fmt: skip
+
+
+def _ate(est: Estimate, batch: VioBatch) -> Array:
+    gt = batch.groundtruth_positions
+    fit = umeyama(est.positions, gt, with_scale=False)
+    aligned = est.positions @ fit.rotation.T + fit.translation[None]
+    return jnp.sqrt(jnp.mean(jnp.sum((aligned - gt) ** 2, axis=-1)))
+
+
+def _relative_translations(positions: Array, quaternions: Array) -> Array:
+    from msjax.geometry import quaternion
+
+    r = quaternion.to_matrix(quaternions[:-1])
+    return jnp.einsum("kji,kj->ki", r, positions[1:] - positions[:-1])
+
+
+def _rpe(est: Estimate, batch: VioBatch) -> Array:
+    d_est = _relative_translations(est.positions, est.quaternions)
+    d_gt = _relative_translations(batch.groundtruth_positions, batch.groundtruth_quaternions)
+    return jnp.sqrt(jnp.mean(jnp.sum((d_est - d_gt) ** 2, axis=-1)))
+
+
+def _nll(est: Estimate, batch: VioBatch) -> Array:
+    del batch
+    used = est.accepted
+    terms = jnp.where(used, 0.5 * (est.nis + est.log_det), 0.0)
+    return jnp.sum(terms) / jnp.maximum(jnp.sum(used), 1).astype(terms.dtype)
+
+
+_LOSS_FNS = {"ate": _ate, "rpe": _rpe, "nll": _nll}
+
+
+def estimate_loss(
+    est: Estimate,
+    batch: VioBatch,
+    kind: str | Mapping[str, float] | tuple[tuple[str, float], ...] = "ate",
+) -> Float[Array, ""]:
+    """A scalar loss of an `Estimate` of `batch` (module note): "ate" (m), "rpe" (m per frame
+    pair), "nll" (per used measurement row, without the constant `3 log 2π`) or weights of
+    kinds, a mapping or (hashable, for a static `jit` argument) a tuple of (kind, weight)."""
+    weights = {kind: 1.0} if isinstance(kind, str) else dict(kind)
+    unknown = sorted(set(weights) - set(LOSSES))
+    if unknown or not weights:
+        raise ValueError(f"loss kinds must be among {LOSSES}, got {sorted(weights)}")
+    return sum(w * _LOSS_FNS[k](est, batch) for k, w in weights.items())  # type: ignore[return-value]
+
+
+def loss(
+    params: VioParams,
+    batch: VioBatch,
+    kind: str | Mapping[str, float] | tuple[tuple[str, float], ...] = "ate",
+) -> Float[Array, ""]:
+    """`estimate_loss(estimate(params, batch), batch, kind)`: the scalar to differentiate."""
+    return estimate_loss(estimate(params, batch), batch, kind)
+
+
+def stack(batches: list[VioBatch]) -> VioBatch:
+    """Batches of equal shapes (frames, IMU steps, capacity, configuration) stacked along a new
+    leading axis, for `jax.vmap(estimate, in_axes=(None, 0))`."""
+    if not batches:
+        raise ValueError("stack needs at least one VioBatch")
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *batches)
+
+
+def _ransac_all(keys, points, pixels, mask, camera, num_hypotheses: int, threshold_px):
+    def one(x):
+        key, pk, px, m = x
+        rs = pnp_ransac(key, pk, px, camera, m, num_hypotheses=num_hypotheses,
+                        threshold_px=threshold_px)  # fmt: skip
+        return rs.pose, rs.inliers
+
+    return jax.lax.map(one, (keys, points, pixels, mask))
+
+
+_RANSAC = jax.jit(_ransac_all, static_argnames=("num_hypotheses",))
+
+
+def prepare_batch(
+    sequence: Sequence,
+    config: "str | configs.CameraConfig",
+    *,
+    frames: int | None = None,
+    seed: int = 0,
+    frontend_options: Any = None,
+    vo_options: Any = None,
+    min_inliers: int = MIN_INLIERS,
+    progress: bool = False,
+) -> VioBatch:
+    """The `VioBatch` of a sequence with IMU and ground truth (module note).
+
+    Args:
+        sequence: with the cameras of `config`, an IMU and ground truth.
+        config: a configuration (`msjax.vio.configs`) or its name; a composition ("union")
+            gives one slot per part.
+        frames: the first N frames (None: all).
+        seed: RANSAC seed (as `msjax run --seed`).
+        frontend_options, vo_options: as `run_sequence` takes them (None: the presets of the
+            sequence's data source, as `msjax run`).
+        min_inliers: as `visual_measurements`.
+        progress: tqdm bars of the front-end.
+    """
+    from msjax.vio.pipeline import FRONTEND_OPTIONS, VO_OPTIONS
+
+    cfg = configs.get(config)
+    if sequence.imu is None or sequence.groundtruth is None:
+        raise ValueError(f"sequence {sequence.name!r} needs an IMU and ground truth")
+    if not cfg.available(sequence):
+        raise ValueError(f"sequence {sequence.name!r} has no cameras for {cfg.name!r}")
+    source = str(sequence.metadata.get("source", ""))
+    fe_options = FRONTEND_OPTIONS.get(source) if frontend_options is None else frontend_options
+    be_options = VO_OPTIONS.get(source) if vo_options is None else vo_options
+    # The frames as `run_sequence` takes them: the visible reference camera's when it exists.
+    first = configs.VISIBLE if "visible" in sequence.stereo_pairs else cfg
+    fr = prepare(sequence, first.reference_camera(sequence), frames)
+    n = len(fr.times)
+    slots = []
+    for part in cfg.slots:
+        arrays = frontend_arrays(sequence, part, n, frontend_options=fe_options,
+                                 progress=progress)  # fmt: skip
+        vm = backend_measurements(sequence, part, arrays, seed=seed, vo_options=be_options,
+                                  min_inliers=min_inliers)  # fmt: skip
+        opts = resolved_vo_options(sequence, part, n, be_options)
+        pose0, inliers = _RANSAC(
+            pair_keys(seed, n - 1), arrays.points, arrays.pixels, arrays.mask, arrays.camera,
+            num_hypotheses=opts.num_hypotheses, threshold_px=opts.threshold_px,
+        )  # fmt: skip
+        slots.append(PairArrays(
+            jnp.asarray(arrays.points), jnp.asarray(arrays.pixels),
+            jnp.asarray(arrays.pixels_right), jnp.asarray(arrays.mask),
+            jnp.asarray(arrays.mask_right), inliers, pose0, jnp.asarray(vm.ok),
+            arrays.camera, jnp.asarray(arrays.baseline), arrays.body_from_camera,
+            part.modality, opts.robust, opts.scale, opts.disparity_sigma,
+        ))  # fmt: skip
+    local = fr.imu_index - fr.imu_index[0]
+    inputs_module.check_timestamps(fr.imu_times)
+    gt = fr.groundtruth
+    return VioBatch(
+        jnp.asarray(np.diff(fr.imu_times)), jnp.asarray(fr.gyro[:-1]),
+        jnp.asarray(fr.accel[:-1]), jnp.asarray(local[1:] - 1), tuple(slots),
+        initial_nominal(fr), jnp.asarray(gt.positions), jnp.asarray(gt.quaternions),
+        jnp.asarray(fr.times),
+    )  # fmt: skip
