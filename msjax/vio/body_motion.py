@@ -54,6 +54,8 @@ class VisualMeasurements(NamedTuple):
         timing: seconds of the front-end and the back-end.
         gyro_consistency: `gyro_consistency` of the VO before the check (None: no IMU or too
             few measured pairs); above `GYRO_CONSISTENCY` no pair is measured.
+        features: (N-1, F) the pair features of the learned noise model
+            (`msjax.vio.noise.FEATURES`, 0 where not measured); None for simulated VO.
     """
 
     z: np.ndarray
@@ -64,6 +66,7 @@ class VisualMeasurements(NamedTuple):
     num_inliers: np.ndarray
     timing: dict[str, float]
     gyro_consistency: float | None = None
+    features: np.ndarray | None = None
 
 
 def from_body_motions(

@@ -176,7 +176,28 @@ def run_filter(
     return FilterResult(Trajectory(fr.times, pos, quat), counts, out)
 
 
+_NOISE_MODEL = jax.jit(lambda model, f, r: jax.vmap(model)(f, r))
+
+
 def scale_measurements(vm: VisualMeasurements, params: VioParams, modality: str):
-    """`vm` with its covariances times the modality's `params.vo_variance_scale` factor."""
+    """`vm` with its covariances as the filter takes them: corrected by the learned noise
+    model `params.vo_noise` (when set; on the measured pairs, from `vm.features`) and times the
+    modality's `params.vo_variance_scale` factor, as `msjax.vio.graph.noise_covariance`.
+
+    Raises:
+        ValueError: `params.vo_noise` is set and `vm` has no features (simulated VO).
+    """
+    z_cov = np.asarray(vm.z_cov)
+    if params.vo_noise is not None:
+        if vm.features is None:
+            raise ValueError(
+                "the learned VO noise model (params.vo_noise) needs the pair features of the "
+                "VO back-end; these measurements have none"
+            )
+        safe = np.where(vm.ok[:, None, None], z_cov, np.eye(6))
+        corrected = np.asarray(_NOISE_MODEL(params.vo_noise, vm.features, safe))
+        z_cov = np.where(vm.ok[:, None, None], corrected, z_cov)
     factor = float(np.asarray(params.vo_scale(modality)))
-    return vm if factor == 1.0 else vm._replace(z_cov=np.asarray(vm.z_cov) * factor)
+    if factor == 1.0 and params.vo_noise is None:
+        return vm
+    return vm._replace(z_cov=z_cov * factor)

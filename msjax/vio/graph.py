@@ -4,22 +4,28 @@
 `prepare_batch(seq, config)` runs what is not differentiable once: the OpenCV front-end
 (correspondences), RANSAC (its pose and inlier set, then held fixed) and the decision of which
 frame pairs measure (front-end, VO and gyro checks, as `msjax run` decides them), and stores
-them with the IMU samples and the ground truth as static-shape arrays, a `VioBatch`.
-`estimate(params, batch)` is pure and jit-able: per frame pair and modality, motion-only BA from
-the RANSAC pose (`stereo_vo.refine_motion`; optimistix Levenberg-Marquardt, gradients by
-`ImplicitAdjoint`) → the camera motion and its BA covariance → the body's `RelativePose`
-measurement (`body_motion.body_measurement`) → the measurement-noise model → the filter's inputs
-(`filters.inputs.scatter`) → the ESKF (`eskf.run`) → poses at the frame times. `loss(params,
-batch, kind)` reduces an `Estimate` to a scalar: "ate" (RMS position error after the SE(3)
-alignment `geometry.alignment.umeyama`, differentiable), "rpe" (RMS error of the frame-to-frame
-translations), "nll" (the innovation negative log-likelihood, no ground truth needed) or a
-weighted sum `{"ate": 1.0, "nll": 0.01}`.
+them with the IMU samples, the image statistics of the noise model and the ground truth as
+static-shape arrays, a `VioBatch`. `estimate(params, batch)` is pure and jit-able: per frame
+pair and modality, motion-only BA from the RANSAC pose (`stereo_vo.refine_motion`; optimistix
+Levenberg-Marquardt, gradients by `ImplicitAdjoint`) → the camera motion and its BA covariance
+→ the body's `RelativePose` measurement (`body_motion.body_measurement`) and the pair's features
+(`noise.pair_features`) → the measurement-noise model (`noise_covariance`: the learned
+`params.vo_noise`, if any, then the modality's variance scale) → the filter's inputs
+(`filters.inputs.scatter`) → the ESKF (`eskf.run`) → poses at the frame times. The BA half,
+`measure(batch)`, does not depend on the parameters: `estimate(params, batch, measurements)`
+takes it precomputed (what `msjax.vio.tune.fit` does). `loss(params, batch, kind)` reduces an
+`Estimate` to a scalar: "ate" (RMS position error after the SE(3) alignment
+`geometry.alignment.umeyama`, differentiable), "log_ate", "rpe" (RMS error of the
+frame-to-frame translations), "nll" (the innovation negative log-likelihood, no ground truth
+needed) or a weighted sum `{"ate": 1.0, "nll": 0.01}`; `gate_fraction` is the share of VO
+measurements inside a chi-square gate.
 
 Everything the parameters reach is differentiable: the IMU noise, the initial standard
-deviations, the VO variance scale per modality and the gate's probability (the gate decision
-itself is a step), and the pixel and point observations through BA. At the default parameters
-`estimate` gives `msjax run`'s EKF trajectory (tested). Batches of equal shapes stack
-(`stack`) for `jax.vmap(estimate, in_axes=(None, 0))`.
+deviations, the VO variance scale per modality, the noise network's weights and the gate's
+probability (the gate decision itself is a step), and the pixel and point observations through
+BA. At the default parameters `estimate` gives `msjax run`'s EKF trajectory, and with a noise
+network `run_sequence(params=...)`'s (tested). Batches of equal shapes stack (`stack`) for
+`jax.vmap(estimate, in_axes=(None, 0))`.
 """
 
 from collections.abc import Mapping
@@ -32,16 +38,17 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from msjax.data.sequence import Sequence
-from msjax.filters import error_state, eskf, measurements
+from msjax.filters import error_state, eskf
 from msjax.filters import inputs as inputs_module
 from msjax.filters.error_state import initial_state
 from msjax.filters.gate import chi2_ppf
+from msjax.filters.measurements import RelativePose
 from msjax.filters.state import NominalState
 from msjax.geometry import se3
 from msjax.geometry.alignment import umeyama
 from msjax.geometry.camera import PinholeCamera
 from msjax.geometry.ransac import pnp_ransac
-from msjax.vio import configs
+from msjax.vio import configs, noise
 from msjax.vio.body_motion import body_measurement
 from msjax.vio.frames import initial_nominal, prepare
 from msjax.vio.params import VioParams
@@ -50,11 +57,12 @@ from msjax.vio.vo_runner import (
     MIN_INLIERS,
     backend_measurements,
     frontend_arrays,
+    image_statistics,
     pair_keys,
     resolved_vo_options,
 )
 
-LOSSES = ("ate", "rpe", "nll")
+LOSSES = ("ate", "log_ate", "rpe", "nll")
 
 UNMEASURED_VARIANCE = 1e6
 """Covariance (m², rad²) of a pair that does not measure (never used: its row is masked)."""
@@ -70,6 +78,8 @@ class PairArrays(eqx.Module):
         inliers: (P, C) bool, the RANSAC inlier set (held fixed).
         pose0: the RANSAC pose `T_{k+1,k}` per pair (rotation (P, 3, 3), translation (P, 3)).
         measured: (P,) bool, whether the pair measures (as `msjax run` decides).
+        image_stats: (P, 2) texture and contrast of the reference image at k + 1
+            (`noise.image_statistics`, features of the noise model).
         camera: the rectified reference camera (scalars); baseline: metres.
         body_from_camera: `T_bc` of that camera.
         modality: the configuration's name, "visible", "thermal", "multispectral" or "fourway"
@@ -86,6 +96,7 @@ class PairArrays(eqx.Module):
     inliers: Bool[Array, "p c"]
     pose0: se3.Pose
     measured: Bool[Array, " p"]
+    image_stats: Float[Array, "p 2"]
     camera: PinholeCamera
     baseline: Float[Array, ""]
     body_from_camera: se3.Pose
@@ -126,6 +137,7 @@ class Estimate(NamedTuple):
         pose_covariance: (N, 6, 6) covariance of `[δp, δθ]` at the frame times.
         measurements: (P, S, 6) the body measurements z per pair and slot, and
         measurement_covariance: (P, S, 6, 6) their covariance after the noise model.
+        features: (P, S, F) the noise model's pair features (`noise.FEATURES`).
         nis, log_det: (P, S) of each row's innovation (0 where not used).
         accepted: (P, S) bool, the rows the filter used.
         measured: (P, S) bool, the rows given to the filter.
@@ -137,6 +149,7 @@ class Estimate(NamedTuple):
     pose_covariance: Float[Array, "N 6 6"]
     measurements: Float[Array, "p s 6"]
     measurement_covariance: Float[Array, "p s 6 6"]
+    features: Float[Array, "p s f"]
     nis: Float[Array, "p s"]
     log_det: Float[Array, "p s"]
     accepted: Bool[Array, "p s"]
@@ -144,46 +157,99 @@ class Estimate(NamedTuple):
     status: Int[Array, " n"]
 
 
-def _pair_measurement(slot: PairArrays, j: Array) -> tuple[Array, Array]:
-    """BA of pair j from its RANSAC pose, as the body measurement (z, R) before the noise."""
+def _pair_measurement(slot: PairArrays, j: Array) -> tuple[Array, Array, Array]:
+    """BA of pair j from its RANSAC pose: the body measurement (z, R) before the noise model
+    and the pair's features (`noise.pair_features`)."""
     pose0 = se3.Pose(slot.pose0.rotation[j], slot.pose0.translation[j])
-    motion, cov, _ = refine_motion(
+    motion, cov, ba = refine_motion(
         pose0, slot.inliers[j], slot.points[j], slot.pixels[j], slot.mask[j], slot.camera,
         pixels_right_k1=slot.pixels_right[j], mask_right=slot.mask_right[j],
         baseline=slot.baseline, robust=slot.robust, scale=slot.scale,
         disparity_sigma=slot.disparity_sigma,
     )  # fmt: skip
-    return body_measurement(motion, cov, slot.body_from_camera)
+    z, r = body_measurement(motion, cov, slot.body_from_camera)
+    features = noise.pair_features(
+        z, r, slot.inliers[j], slot.mask[j], slot.points[j], ba.cost, ba.num_inliers,
+        slot.image_stats[j], slot.modality,
+    )  # fmt: skip
+    return z, r, features
 
 
-def slot_measurements(params: VioParams, slot: PairArrays) -> tuple[Array, Array]:
-    """The body measurements (P, 6) and their covariances (P, 6, 6) of one slot: BA per pair
-    (a sequential `lax.map`, faster than `vmap` on CPU for while loops), the unmeasured pairs
-    replaced by zeros and `UNMEASURED_VARIANCE`, the covariance times the modality's
-    `params.vo_variance_scale` factor (1 by default: the BA Hessian, the thesis's choice)."""
+class Measurements(eqx.Module):
+    """The BA half of `estimate` for a batch, before the noise model: what does not depend on
+    `VioParams` (so a fit of the parameters computes it once, `measure`).
+
+    Attributes:
+        z: (P, S, 6) body measurements per pair and slot (0 where not measured).
+        covariance: (P, S, 6, 6) their BA covariance in the body frame (I where not measured).
+        features: (P, S, F) the pair features of the noise model (0 where not measured).
+        measured: (P, S) bool.
+    """
+
+    z: Float[Array, "p s 6"]
+    covariance: Float[Array, "p s 6 6"]
+    features: Float[Array, "p s f"]
+    measured: Bool[Array, "p s"]
+
+
+def _slot_bundle(slot: PairArrays) -> tuple[Array, Array, Array]:
+    # BA per pair: a sequential `lax.map`, faster than `vmap` on CPU for while loops.
     num_pairs = slot.measured.shape[0]
-    z, r = jax.lax.map(lambda j: _pair_measurement(slot, j), jnp.arange(num_pairs))
+    z, r, f = jax.lax.map(lambda j: _pair_measurement(slot, j), jnp.arange(num_pairs))
     ok = slot.measured
     # Unmeasured pairs: their BA ran on whatever the pair had (maybe nothing); `where` keeps
-    # their values and gradients out.
+    # their values and gradients out (their features are made finite first, so a network's
+    # gradient never sees a NaN).
+    f = jnp.where(ok[:, None] & jnp.isfinite(f), f, 0.0)
     z = jnp.where(ok[:, None], z, 0.0)
-    eye = jnp.eye(6, dtype=r.dtype)
-    r = jnp.where(ok[:, None, None], r * params.vo_scale(slot.modality), UNMEASURED_VARIANCE * eye)
-    return z, r
+    r = jnp.where(ok[:, None, None], r, jnp.eye(6, dtype=r.dtype))
+    return z, r, f
 
 
-def estimate(params: VioParams, batch: VioBatch) -> Estimate:
-    """The ESKF trajectory of `batch` under `params` (module note). Pure, jit- and vmap-able."""
-    zs, rs = zip(*(slot_measurements(params, s) for s in batch.slots), strict=True)
-    z, z_cov = jnp.stack(zs, axis=1), jnp.stack(rs, axis=1)
+def measure(batch: VioBatch) -> Measurements:
+    """BA of every pair and slot from its RANSAC pose: the body measurements, their Hessian
+    covariance and the pair features (`Measurements`). Pure; differentiable w.r.t. the
+    batch's points and pixels."""
+    zs, rs, fs = zip(*(_slot_bundle(s) for s in batch.slots), strict=True)
     measured = jnp.stack([s.measured for s in batch.slots], axis=1)
+    return Measurements(jnp.stack(zs, 1), jnp.stack(rs, 1), jnp.stack(fs, 1), measured)
+
+
+def noise_covariance(
+    params: VioParams, measurements: Measurements, modalities: tuple[str, ...]
+) -> Float[Array, "p s 6 6"]:
+    """The covariances the filter takes: each measured row's BA covariance corrected by
+    `params.vo_noise` (when set) and times its slot modality's `params.vo_variance_scale`
+    factor (1 by default: the BA Hessian, the thesis's choice); `UNMEASURED_VARIANCE · I`
+    elsewhere."""
+    r = measurements.covariance
+    if params.vo_noise is not None:
+        flat = jax.vmap(params.vo_noise)(measurements.features.reshape(-1, noise.NUM_FEATURES),
+                                         r.reshape(-1, 6, 6))  # fmt: skip
+        r = flat.reshape(r.shape)
+    scale = jnp.stack([params.vo_scale(m) for m in modalities])
+    eye = jnp.eye(6, dtype=r.dtype)
+    ok = measurements.measured[..., None, None]
+    return jnp.where(ok, r * scale[None, :, None, None], UNMEASURED_VARIANCE * eye)
+
+
+def estimate(
+    params: VioParams, batch: VioBatch, measurements: Measurements | None = None
+) -> Estimate:
+    """The ESKF trajectory of `batch` under `params` (module note). Pure, jit- and vmap-able.
+
+    `measurements` (from `measure(batch)`) skips the BA half, which does not depend on
+    `params`: the same result, for fitting parameters other than the observations."""
+    meas = measure(batch) if measurements is None else measurements
+    z, features, measured = meas.z, meas.features, meas.measured
+    z_cov = noise_covariance(params, meas, tuple(s.modality for s in batch.slots))
     inputs = inputs_module.scatter(
         batch.dt, batch.gyro, batch.accel, batch.steps, z, z_cov, measured, True
     )
     sigma = params.initial_sigma()
     initial = initial_state(batch.nominal0, jnp.repeat(sigma, 3))
     gate = chi2_ppf(params.gate_probability, 6.0)
-    out = eskf.run(params.imu_noise, inputs, initial, model=measurements.RelativePose(),
+    out = eskf.run(params.imu_noise, inputs, initial, model=RelativePose(),
                    gate=gate)  # fmt: skip
     steps = batch.steps
     pos = jnp.concatenate([initial.nominal.position[None], out.states.position[steps]])
@@ -192,7 +258,7 @@ def estimate(params: VioParams, batch: VioBatch) -> Estimate:
     cov0 = initial.covariance[pose][:, pose]
     pose_cov = jnp.concatenate([cov0[None], out.pose_covariance[steps]])
     return Estimate(
-        pos, quat, pose_cov, z, z_cov, out.nis[steps], out.log_det[steps],
+        pos, quat, pose_cov, z, z_cov, features, out.nis[steps], out.log_det[steps],
         out.accepted[steps], measured, out.status,
     )  # fmt: skip
 
@@ -224,7 +290,19 @@ def _nll(est: Estimate, batch: VioBatch) -> Array:
     return jnp.sum(terms) / jnp.maximum(jnp.sum(used), 1).astype(terms.dtype)
 
 
-_LOSS_FNS = {"ate": _ate, "rpe": _rpe, "nll": _nll}
+def _log_ate(est: Estimate, batch: VioBatch) -> Array:
+    return jnp.log(_ate(est, batch))
+
+
+_LOSS_FNS = {"ate": _ate, "log_ate": _log_ate, "rpe": _rpe, "nll": _nll}
+
+
+def gate_fraction(est: Estimate, probability: float = 0.95) -> Float[Array, ""]:
+    """The fraction of the measured rows whose NIS is inside the chi-square gate of
+    `probability` (6 degrees of freedom): about `probability` for consistent covariances
+    (NaN when nothing was measured)."""
+    inside = est.measured & (est.nis <= chi2_ppf(jnp.asarray(probability, est.nis.dtype), 6.0))
+    return jnp.sum(inside) / jnp.sum(est.measured)
 
 
 def estimate_loss(
@@ -232,7 +310,8 @@ def estimate_loss(
     batch: VioBatch,
     kind: str | Mapping[str, float] | tuple[tuple[str, float], ...] = "ate",
 ) -> Float[Array, ""]:
-    """A scalar loss of an `Estimate` of `batch` (module note): "ate" (m), "rpe" (m per frame
+    """A scalar loss of an `Estimate` of `batch` (module note): "ate" (m), "log_ate" (its
+    natural log: a mean over sequences is the log of their geometric mean), "rpe" (m per frame
     pair), "nll" (per used measurement row, without the constant `3 log 2π`) or weights of
     kinds, a mapping or (hashable, for a static `jit` argument) a tuple of (kind, weight)."""
     weights = {kind: 1.0} if isinstance(kind, str) else dict(kind)
@@ -321,11 +400,13 @@ def prepare_batch(
             pair_keys(seed, n - 1), arrays.points, arrays.pixels, arrays.mask, arrays.camera,
             num_hypotheses=opts.num_hypotheses, threshold_px=opts.threshold_px,
         )  # fmt: skip
+        stats = image_statistics(sequence, part, n)
         slots.append(PairArrays(
             jnp.asarray(arrays.points), jnp.asarray(arrays.pixels),
             jnp.asarray(arrays.pixels_right), jnp.asarray(arrays.mask),
             jnp.asarray(arrays.mask_right), inliers, pose0, jnp.asarray(vm.ok),
-            arrays.camera, jnp.asarray(arrays.baseline), arrays.body_from_camera,
+            jnp.asarray(stats), arrays.camera,
+            jnp.asarray(arrays.baseline), arrays.body_from_camera,
             part.modality, opts.robust, opts.scale, opts.disparity_sigma,
         ))  # fmt: skip
     local = fr.imu_index - fr.imu_index[0]

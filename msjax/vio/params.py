@@ -12,7 +12,9 @@ natural logs (so a gradient step can never make them negative):
   covariance of that modality's measurements (factor 1: the bundle-adjustment Hessian as the
   measurement covariance, the thesis's model);
 - `gate_probability`: the chi-square gate of every VO measurement (6 degrees of freedom), also
-  the agreement test of `union`'s two VO motions.
+  the agreement test of `union`'s two VO motions;
+- `vo_noise`: None (the BA covariance as above) or a learned measurement-noise model,
+  `msjax.vio.noise.HeteroscedasticNoise`, correcting each pair's covariance from its features.
 
 `make` and `replace` take natural units (`initial_sigma=`, `vo_variance_scale=`) and store the
 logs; `initial_sigma()` and `vo_scale(modality)` give them back. `pipeline.run_sequence(seq,
@@ -41,7 +43,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from msjax.filters import eskf, imu
-from msjax.vio import configs
+from msjax.vio import configs, noise
 
 MODALITIES = configs.MODALITIES
 """The VO sources with their own noise scale (`union` uses the visible and thermal ones)."""
@@ -90,12 +92,15 @@ class VioParams(eqx.Module):
         log_vo_variance_scale: (4,) logs of the BA-covariance factor per modality of
             `MODALITIES`.
         gate_probability: () chi-square gate probability in (0, 1).
+        vo_noise: None or a `noise.HeteroscedasticNoise` applied to every VO covariance
+            (after which the modality's scale applies).
     """
 
     imu_noise: eskf.NoiseParams
     log_initial_sigma: Float[Array, " 6"]
     log_vo_variance_scale: Float[Array, " 4"]
     gate_probability: Float[Array, ""]
+    vo_noise: noise.HeteroscedasticNoise | None = None
 
     def __check_init__(self):
         shapes = {"log_initial_sigma": (6,), "log_vo_variance_scale": (len(MODALITIES),),
@@ -179,6 +184,9 @@ class VioParams(eqx.Module):
                 for m, v in zip(MODALITIES, np.asarray(self.vo_variance_scale()), strict=True)
             },
             "gate_probability": float(np.asarray(self.gate_probability)),
+            "vo_noise": None if self.vo_noise is None else {
+                "model": "heteroscedastic", **self.vo_noise.config()
+            },
         }
 
 
@@ -252,9 +260,10 @@ def for_source(source: str, name: str = "") -> VioParams:
     return make(preset.noise, preset.initial_sigma)
 
 
-def _like() -> VioParams:
+def _like(vo_noise: dict[str, Any] | None = None) -> VioParams:
     # Any valid instance: `load` needs the tree's structure, shapes and dtypes.
-    return make(imu.MTI_G_710, (1.0,) * 6)
+    p = make(imu.MTI_G_710, (1.0,) * 6)
+    return p if vo_noise is None else p.replace(vo_noise=noise.like(vo_noise))
 
 
 def save(path: str | os.PathLike, params: VioParams) -> Any:
@@ -277,7 +286,17 @@ def load(path: str | os.PathLike) -> VioParams:
     """
     from msjax.nets import checkpoint
 
-    loaded = checkpoint.load(path, _like(), None, None, name=CHECKPOINT_NAME)
+    header = checkpoint.read_header(path)
+    values = (header.get("meta") or {}).get("values") or {}
+    vo_noise = values.get("vo_noise") if isinstance(values, dict) else None
+    try:
+        like = _like(vo_noise)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(
+            f"parameter file {path}: unreadable vo_noise description {vo_noise!r}"
+        ) from e
+    loaded = checkpoint.load(path, like, None, None, name=CHECKPOINT_NAME)
     p = loaded.model
     # Rebuilt through the constructor, so values out of range are refused here too.
-    return VioParams(p.imu_noise, p.log_initial_sigma, p.log_vo_variance_scale, p.gate_probability)
+    return VioParams(p.imu_noise, p.log_initial_sigma, p.log_vo_variance_scale,
+                     p.gate_probability, p.vo_noise)  # fmt: skip

@@ -123,12 +123,16 @@ class MotionEstimate(NamedTuple):
         covariance: (6, 6) covariance of `δ = [rho, phi]` in `motion = motion_hat · Exp(δ)`.
         num_inliers: BA inliers (0 when RANSAC failed).
         status: int `VOStatus` code.
+        inliers: (n,) bool, the RANSAC inlier set BA refined on.
+        cost: BA's final robust cost (`motion_only.BAResult.cost`).
     """
 
     motion: se3.Pose
     covariance: Float[Array, "6 6"]
     num_inliers: Int[Array, ""]
     status: Int[Array, ""]
+    inliers: Bool[Array, " n"]
+    cost: Float[Array, ""]
 
 
 def refine_motion(
@@ -279,4 +283,6 @@ def estimate_motion(
         covariance=cov,
         num_inliers=jnp.where(ransac_ok, ba.num_inliers, 0),
         status=status,
+        inliers=rs.inliers,
+        cost=ba.cost,
     )

@@ -24,7 +24,7 @@ import numpy as np
 
 from msjax.data.sequence import Sequence
 from msjax.geometry import se3
-from msjax.vio import configs
+from msjax.vio import configs, noise
 from msjax.vio.body_motion import BATCH, VisualMeasurements, body_measurements
 from msjax.vio.gyro_check import (
     GYRO_CONSISTENCY,
@@ -91,11 +91,15 @@ def _run_backend(
     camera,
     baseline,
     body_from_camera: se3.Pose,
+    stats: np.ndarray,
+    onehot: np.ndarray,
 ):
-    """`estimate_motion` and `body_measurement` over all pairs in chunks of `BATCH`.
+    """`estimate_motion`, `body_measurement` and the noise model's pair features
+    (`noise.pair_features`, with the image statistics `stats` and the modality `onehot`) over
+    all pairs in chunks of `BATCH`.
 
     The last chunk is padded with fully masked problems. Returns numpy `(z, z_cov,
-    num_inliers, status values)`.
+    num_inliers, status values, features)`.
     """
     fn = _backend(options)
     m = keys.shape[0]
@@ -104,6 +108,7 @@ def _run_backend(
         keys = jnp.concatenate([keys, jax.random.split(jax.random.key(0), pad)])
         arrays = {k: np.concatenate([v, np.zeros((pad, *v.shape[1:]), v.dtype)])
                   for k, v in arrays.items()}  # fmt: skip
+        stats = np.concatenate([stats, np.zeros((pad, 2))])
     outs = []
     for i in range(0, m + pad, BATCH):
         sl = slice(i, i + BATCH)
@@ -112,9 +117,24 @@ def _run_backend(
             arrays["pixels_right"][sl], arrays["mask_right"][sl], camera, baseline,
         )  # fmt: skip
         z, z_cov = body_measurements(est.motion, est.covariance, body_from_camera)
+        feats = _FEATURES(z, z_cov, est.inliers, arrays["mask"][sl], arrays["points"][sl],
+                          est.cost, est.num_inliers, stats[sl], onehot)  # fmt: skip
         outs.append((np.asarray(z), np.asarray(z_cov), np.asarray(est.num_inliers),
-                     np.asarray(est.status).astype(int)))  # fmt: skip
-    return tuple(np.concatenate([o[i] for o in outs])[:m] for i in range(4))
+                     np.asarray(est.status).astype(int), np.asarray(feats)))  # fmt: skip
+    return tuple(np.concatenate([o[i] for o in outs])[:m] for i in range(5))
+
+
+# The noise model's pair features over a batch; the modality is an array argument (one-hot):
+# one compilation serves every configuration.
+_FEATURES = jax.jit(jax.vmap(noise.pair_features, in_axes=(0, 0, 0, 0, 0, 0, 0, 0, None)))
+
+
+def image_statistics(seq: Sequence, config: "str | configs.CameraConfig", num_frames: int):
+    """(num_frames - 1, 2) `noise.image_statistics` of the reference camera's frames 1 to
+    num_frames - 1 (frame k + 1 of pair k): features of the learned noise model."""
+    camera = seq.cameras[configs.get(config).reference_camera(seq)]
+    stats = [noise.image_statistics(camera.images[k]) for k in range(1, num_frames)]
+    return np.asarray(stats, np.float64).reshape(num_frames - 1, 2)
 
 
 def frontend_outputs(
@@ -315,13 +335,15 @@ def backend_measurements(
     stack = {f: getattr(arrays, f)
              for f in ("points", "pixels", "pixels_right", "mask", "mask_right")}  # fmt: skip
     fe_status = arrays.status
-    z, z_cov, inliers, vo_status = _run_backend(
+    z, z_cov, inliers, vo_status, features = _run_backend(
         opts,
         pair_keys(seed, num_frames - 1),
         stack,
         arrays.camera,
         np.asarray(arrays.baseline),
         arrays.body_from_camera,
+        image_statistics(seq, config, num_frames),
+        noise.modality_onehot(configs.get(config).modality),
     )
     finite = np.all(np.isfinite(z), axis=1) & np.all(np.isfinite(z_cov), axis=(1, 2))
     ok = (fe_status == 0) & (vo_status == 0) & finite & (inliers >= min_inliers)
@@ -335,8 +357,9 @@ def backend_measurements(
         ok, vo_status = gyro_gate(ok, vo_status, consistency, gyro_check)
     z = np.where(ok[:, None], z, 0.0)
     z_cov = np.where(ok[:, None, None], z_cov, _BIG * np.eye(6))
+    features = np.where(ok[:, None] & np.isfinite(features), features, 0.0)
     t2 = time.perf_counter()
     return VisualMeasurements(
         z, z_cov, ok, fe_status, vo_status, inliers,
-        {"frontend_s": arrays.seconds, "backend_s": t2 - t1}, consistency,
+        {"frontend_s": arrays.seconds, "backend_s": t2 - t1}, consistency, features,
     )  # fmt: skip

@@ -12,7 +12,7 @@ import pytest
 
 from msjax.data import synthetic
 from msjax.filters import eskf
-from msjax.vio import graph, pipeline
+from msjax.vio import graph, noise, pipeline, tune
 from msjax.vio import params as vp
 
 _ESTIMATE = jax.jit(graph.estimate)
@@ -51,6 +51,62 @@ def test_estimate_is_msjax_runs_ekf(seq, visible):
     np.testing.assert_allclose(both, ate + 0.5 * nll, rtol=1e-12)
     with pytest.raises(ValueError, match="loss kinds"):
         graph.estimate_loss(est, visible, "ape")
+
+
+def _random_noise_model(features, key=0, size=0.5):
+    """A heteroscedastic model normalised on `features` with every weight moved off zero."""
+    model = noise.HeteroscedasticNoise.init(jax.random.key(key), features, width=8)
+    rng = np.random.default_rng(key)
+    moved = jax.tree.map(
+        lambda x: x + size * jnp.asarray(rng.normal(size=x.shape)) if eqx.is_inexact_array(x)
+        else x, model.layers)  # fmt: skip
+    return eqx.tree_at(lambda m: m.layers, model, moved)
+
+
+@pytest.mark.slow
+def test_a_learned_noise_model_runs_the_same_in_msjax_run_and_the_graph(seq, visible):
+    """With a heteroscedastic noise model, `run_sequence(params=...)` (the back-end's features,
+    `scale_measurements`) and `graph.estimate` give the same covariances and trajectory; the
+    back-end's features are the graph's."""
+    meas = jax.jit(graph.measure)(visible)
+    ok = np.asarray(meas.measured[:, 0])
+    model = _random_noise_model(np.asarray(meas.features[:, 0])[ok])
+    params = vp.for_sequence(seq).replace(vo_noise=model)
+    est = _ESTIMATE(params, visible)
+    vm = pipeline.visual_measurements(seq, "visible", visible.times.shape[0], progress=False)
+    np.testing.assert_allclose(vm.features[ok], np.asarray(meas.features[ok, 0]), rtol=1e-9,
+                               atol=1e-9)  # fmt: skip
+    scaled = pipeline.scale_measurements(vm, params, "visible")
+    np.testing.assert_allclose(scaled.z_cov[ok], np.asarray(est.measurement_covariance[ok, 0]),
+                               rtol=1e-8)  # fmt: skip
+    # The model changed the covariances (by factors of e^±u), and the trajectory follows.
+    ratio = scaled.z_cov[ok][:, 0, 0] / vm.z_cov[ok][:, 0, 0]
+    assert np.abs(np.log(ratio)).max() > 0.1
+    ekf = pipeline.run_sequence(seq, ["visible"], progress=False, params=params)
+    traj = ekf["trajectories"]["visible"]["ekf"]
+    np.testing.assert_allclose(est.positions, traj.positions, rtol=0, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_fit_learns_a_noise_model_and_keeps_the_best_holdout(seq, visible):
+    """`tune.fit` of the network on the NLL: the training loss falls, the hold-out set picks
+    the parameters kept, and the feature statistics stay fixed."""
+    meas = jax.jit(graph.measure)(visible)
+    ok = np.asarray(meas.measured[:, 0])
+    start = vp.for_sequence(seq).replace(
+        vo_noise=noise.HeteroscedasticNoise.init(jax.random.key(0), meas.features[ok, 0]))
+    hold = graph.prepare_batch(seq, "visible", seed=1)
+    res = tune.fit(start, [visible], [hold], kind="nll", groups=("network",), steps=6,
+                   learning_rate=0.05, eval_every=2)  # fmt: skip
+    assert [e["step"] for e in res.history] == [0, 2, 4, 6]
+    best = min(res.history, key=lambda e: e["holdout"])
+    assert res.best_step == best["step"] and res.holdout_final == best["holdout"]
+    assert res.history[-1]["train"] < res.initial_loss
+    np.testing.assert_array_equal(res.params.vo_noise.feature_mean, start.vo_noise.feature_mean)
+    np.testing.assert_array_equal(res.params.imu_noise, start.imu_noise)
+    if res.best_step:
+        moved = np.asarray(res.params.vo_noise.layers[-1].weight)
+        assert np.abs(moved).max() > 0
 
 
 @pytest.mark.slow
@@ -111,6 +167,48 @@ def test_gradient_of_the_loss_is_its_central_difference(seq, visible, kind):
         along, fd = _directional_check(fn, grad_fn, params, direction, 1e-4)
         assert abs(along) > 0, name
         np.testing.assert_allclose(along, fd, rtol=1e-4, err_msg=name)
+
+
+@pytest.mark.slow
+def test_gradient_wrt_the_pixels_and_the_noise_network_is_the_central_difference(seq, visible):
+    """d ate / d pixels through BA (`ImplicitAdjoint`) and the filter, and d ate / d weights of a
+    heteroscedastic noise network, equal central differences along random directions (rtol
+    1e-4; h = 1e-3 px moves each pose by ~1e-6, well above BA's converged error, which is
+    quadratic in its 1e-6 step tolerance)."""
+    meas = jax.jit(graph.measure)(visible)
+    ok = np.asarray(meas.measured[:, 0])
+    params = vp.for_sequence(seq).replace(
+        vo_noise=_random_noise_model(np.asarray(meas.features[:, 0])[ok], key=1, size=0.3))
+    rng = np.random.default_rng(5)
+    slot = visible.slots[0]
+    used = np.asarray(slot.inliers & slot.mask & slot.measured[:, None])
+    v_px = jnp.asarray(rng.normal(size=slot.pixels.shape) * used[..., None])
+
+    def with_pixels(t):
+        return eqx.tree_at(lambda b: b.slots[0].pixels, visible, slot.pixels + t * v_px)
+
+    def loss_px(t):
+        return graph.loss(params, with_pixels(t), "ate")
+
+    # d/dt loss(pixels + t v) at 0 by reverse mode is grad · v (the batch's int leaves keep
+    # `jax.grad` off the whole batch).
+    along = float(jax.jit(jax.grad(loss_px))(jnp.zeros(())))
+    fn = jax.jit(loss_px)
+    h = 1e-3
+    fd = (float(fn(h)) - float(fn(-h))) / (2 * h)
+    assert np.isfinite(along) and abs(along) > 0
+    np.testing.assert_allclose(along, fd, rtol=1e-4)
+    # The noise network's weights, through the filter (BA is fixed: `measurements=`).
+    zero = jax.tree.map(jnp.zeros_like, params)
+    leaves = jax.tree.leaves(params.vo_noise.layers)
+    direction = eqx.tree_at(lambda p: p.vo_noise.layers, zero, jax.tree.unflatten(
+        jax.tree.structure(params.vo_noise.layers),
+        [jnp.asarray(rng.normal(size=x.shape)) for x in leaves]))  # fmt: skip
+    loss_net = jax.jit(lambda p: graph.estimate_loss(graph.estimate(p, visible, meas), visible,
+                                                     "ate"))  # fmt: skip
+    along, fd = _directional_check(loss_net, jax.jit(jax.grad(loss_net)), params, direction, 1e-5)
+    assert abs(along) > 0
+    np.testing.assert_allclose(along, fd, rtol=1e-4)
 
 
 @pytest.mark.slow
