@@ -55,6 +55,8 @@ def _one_line(err: str) -> str:
     return lines[0]
 
 
+_TUNE = ["tune", "--out", "p.eqx", "--sequences", "traj1-none-empty"]
+
 BAD_NUMBERS = [
     # (argv, words the one line must contain); each is refused before any work starts.
     (["ransac", "--hypotheses", "0"], "--hypotheses"),
@@ -99,6 +101,19 @@ BAD_NUMBERS = [
     (["eval", "ref.txt", "est.txt", "--delta", "nan"], "--delta"),
     (["eval", "ref.txt", "est.txt", "--max-diff", "-1"], "--max-diff"),
     (["eval", "ref.txt", "est.txt", "--offset", "inf"], "--offset"),
+    (["tune", "--out", "p.eqx"], "give training data"),
+    (["tune", "--out", "p.eqx", "--sequences", "traj9-none-empty"], "unknown sequence"),
+    (["tune", "--out", "p.eqx", "--sequences", "traj1-none-empty@x"], "seed after @"),
+    ([*_TUNE, "--loss", "ape"], "unknown kind"),
+    ([*_TUNE, "--loss", "ate:-1"], "> 0"),
+    ([*_TUNE, "--loss", "ate,ate"], "twice"),
+    ([*_TUNE, "--fit", "gate"], "--fit"),
+    ([*_TUNE, "--fit", "network"], "--model heteroscedastic"),
+    ([*_TUNE, "--config", "ir"], "unknown --config"),
+    ([*_TUNE, "--params", "none.eqx"], "no such file"),
+    (["tune", "--out", "p.eqx", "--euroc", "nowhere"], "not a folder"),
+    ([*_TUNE, "--steps", "-1"], "--steps"),
+    ([*_TUNE, "--lr", "nan"], "finite"),
     (["nonsense"], "invalid choice"),
 ]
 
@@ -210,9 +225,11 @@ def test_run_params_file_reaches_the_pipeline_and_is_written(tmp_path, monkeypat
     # Without --params the pipeline takes its defaults; the run writes what it used.
     assert cli.main(["run", "--config", "visible", "--quiet", "--out", "a"]) == 0
     assert given["params"] is None and (tmp_path / "a" / "params.eqx").is_file()
+    assert "filter parameters: the defaults of" in capsys.readouterr().out
     # With --params the file's values reach run_sequence, and the output holds them again.
     assert cli.main(["run", "--config", "visible", "--quiet", "--out", "b",
                      "--params", "mine.eqx"]) == 0  # fmt: skip
+    assert "filter parameters: mine.eqx\n" in capsys.readouterr().out
     assert given["params"].as_dict() == mine.as_dict()
     assert vp.load(tmp_path / "b" / "params.eqx").as_dict() == mine.as_dict()
     capsys.readouterr()
@@ -439,3 +456,38 @@ def test_run_kitti_clip_vo_only(tmp_path, monkeypatch, capsys):
     from msjax.data import tum
 
     assert tum.read_tum(out / "visible_vo.tum").num_poses == 4
+
+
+@pytest.mark.slow  # prepares two short sequences and compiles BA, the filter and its gradient
+def test_tune_writes_params_that_msjax_run_takes(tmp_path, monkeypatch, capsys):
+    """`msjax tune` end to end: a heteroscedastic noise network fitted on one sequence with a
+    hold-out sequence of another world seed; the parameter file and the JSON it writes; `msjax
+    run --params` takes the file and says so; an existing file it did not write is refused."""
+    from msjax.vio import params as vp
+
+    monkeypatch.chdir(tmp_path)
+    small = ["--duration", "1.5", "--resolution", "320x240"]
+    argv = ["tune", "--sequences", "traj1-none-empty", "--holdout", "traj1-none-empty@1",
+            *small, "--model", "heteroscedastic", "--fit", "network", "--loss", "nll",
+            "--steps", "2", "--eval-every", "1", "--width", "4", "--quiet",
+            "--out", "p.eqx", "--json", "tune.json"]  # fmt: skip
+    assert cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "holdout loss" in out and "wrote p.eqx and tune.json" in out
+    summary = json.loads((tmp_path / "tune.json").read_text())
+    for key in ("initial_loss", "final_loss", "holdout_initial", "holdout_final", "steps",
+                "seconds"):  # fmt: skip
+        assert key in summary
+    assert summary["steps"] == 2 and [e["step"] for e in summary["history"]] == [0, 1, 2]
+    assert summary["train"] == ["traj1-none-empty@0:visible"]
+    assert summary["holdout"] == ["traj1-none-empty@1:visible"]
+    params = vp.load(tmp_path / "p.eqx")
+    assert params.vo_noise is not None and params.vo_noise.config()["width"] == 4
+    assert cli.main(["run", *small, "--config", "visible", "--quiet", "--out", "o",
+                     "--params", "p.eqx"]) == 0  # fmt: skip
+    assert "with a learned heteroscedastic VO noise model" in capsys.readouterr().out
+    # A second tune replaces its own file without --overwrite, but never a file of the user's.
+    (tmp_path / "mine.txt").write_text("notes")
+    code, err = _exit([*argv[:-4], "--out", "mine.txt"], capsys)
+    assert code == 2 and "msjax did not write it" in _one_line(err)
+    assert (tmp_path / "mine.txt").read_text() == "notes"

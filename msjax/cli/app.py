@@ -190,10 +190,12 @@ def build_parser() -> argparse.ArgumentParser:
     from msjax.cli import evaluate as eval_command
     from msjax.cli import montecarlo as montecarlo_command
     from msjax.cli import train as train_command
+    from msjax.cli import tune as tune_command
 
     eval_command.add_parser(sub)
     montecarlo_command.add_parser(sub)
     train_command.add_parser(sub)
+    tune_command.add_parser(sub)
     return parser
 
 

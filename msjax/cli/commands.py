@@ -6,6 +6,7 @@ import json
 import os
 import platform
 import sys
+from typing import Any
 
 from msjax.cli.args import one_line
 from msjax.errors import InputError
@@ -130,6 +131,17 @@ def _persistent_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
+def _params_line(path: str | None, params: Any, seq: Any) -> str:
+    """The line above `msjax run`'s table saying which filter parameters ran."""
+    if params is None:
+        return "filter parameters: none (no IMU: VO only)"
+    noise = "" if params.vo_noise is None else ", with a learned heteroscedastic VO noise model"
+    if path is None:
+        source = getattr(seq, "metadata", {}).get("source", "")
+        return f"filter parameters: the defaults of {source or 'the data source'}{noise}"
+    return f"filter parameters: {path}{noise}"
+
+
 def run(args: argparse.Namespace) -> int:
     from msjax import files
     from msjax.data import euroc, kitti, synthetic
@@ -196,6 +208,7 @@ def run(args: argparse.Namespace) -> int:
         seq, configs, frames=args.frames, seed=args.seed, progress=not args.quiet,
         model=args.model, workers=args.workers, params=params,
     )  # fmt: skip
+    print(_params_line(args.params, result.get("params"), seq))
     print(report.format_table(result))
     with files.atomic_dir(args.out, command="run", overwrite=args.overwrite,
                           inputs=inputs) as tmp:  # fmt: skip
