@@ -229,13 +229,15 @@ def kitti_eskf(
     noise: ImuNoise = KITTI_FILTER_NOISE,
     gate_p: float | None = 0.999,
     seconds: float | None = None,
+    score_after: float | None = None,
 ) -> dict:
     """ESKF with every GPS fix as a `Position(lever_arm)` measurement, scored by `score`.
 
     Returns a dict with `vs_cam0` (estimated IMU poses moved to cam0 by the calibration, against
     the cam0 ground truth), `vs_imu` (IMU positions against the IMU-frame ground truth), the
     accepted / gated counts, the mean NIS (expected 3 for a consistent filter) and
-    `final_gyro_bias`, `final_accel_bias`.
+    `final_gyro_bias`, `final_accel_bias`. `score_after` (s from the first IMU sample) scores
+    only the poses from then on (their own SE(3) alignment), e.g. a hold-out second half.
     """
     t, inputs = kitti_inputs(data, sigma=sigma, seconds=seconds)
     initial = eskf.initial_state(kitti_initial_state(data), jnp.asarray(KITTI_INITIAL_SIGMAS))
@@ -243,6 +245,9 @@ def kitti_eskf(
     model = measurements.Position(lever_arm=jnp.asarray(lever_arm, dtype=jnp.float64))
     out = run_filter(eskf.NoiseParams.from_imu_noise(noise), inputs, initial, model, gate=gate)
     ts, m_imu = _estimate(t, out)
+    if score_after is not None:
+        keep = ts >= data.imu_t[0] + score_after
+        ts, m_imu = ts[keep], m_imu[keep]
     m_cam = m_imu @ np.linalg.inv(kitti_cam0_from_imu())
     has = np.asarray(inputs.has_measurement)
     acc = np.asarray(out.accepted)
@@ -310,3 +315,58 @@ def kitti_ins(data: Kitti, *, horizons=(30.0, 60.0)) -> dict:
         res[name] = errs
     return res
 
+
+
+def kitti_noise_fit(
+    data: Kitti,
+    *,
+    fraction: float = 0.5,
+    start: ImuNoise = KITTI_IMU_NOISE,
+    steps: int = 40,
+    sigma: float = KITTI_GPS_SIGMA,
+) -> dict:
+    """Fit the four IMU noise densities by the innovation likelihood on the first `fraction`
+    of KITTI 00 and score the filter on the rest (issue 16's real-data check).
+
+    `msjax.filters.tuning.fit(loss="nll", optimizer="lbfgs")` through the ungated ESKF with the
+    GPS fixes as `Position` measurements from `start` (gtsam's sigmas as given, with which the
+    gated filter loses lock); no ground truth is used. The fitted densities and the hand-tuned
+    ones (`KITTI_FILTER_NOISE`: the accelerometer's inflated 30x) then run the gated filter over
+    the whole sequence, each scored on the poses after the split (`kitti_eskf(score_after=)`).
+
+    Returns:
+        `{"split_s", "fitted": densities, "nll": {"start", "fitted", "hand_tuned"} on the
+        training half, "heldout": {"fitted", "hand_tuned", "start"}: `kitti_eskf` results on
+        the second half, "seconds"}`.
+    """
+    import time
+
+    from msjax.filters import tuning
+
+    t0 = time.perf_counter()
+    split = fraction * float(data.imu_t[-1] - data.imu_t[0])
+    _, inputs = kitti_inputs(data, sigma=sigma, seconds=split)
+    initial = eskf.initial_state(kitti_initial_state(data), jnp.asarray(KITTI_INITIAL_SIGMAS))
+    model = measurements.Position(lever_arm=jnp.zeros(3, jnp.float64))
+    # The NLL needs no ground truth: the batch's positions are placeholders.
+    train = (inputs, initial, jnp.zeros((inputs.dt.shape[0], 3)))
+    p0 = eskf.NoiseParams.from_imu_noise(start)
+    fitted, _ = tuning.fit(p0, train, loss="nll", steps=steps, optimizer="lbfgs", model=model)
+    batch = tuning.as_batch(train)
+    nll = {
+        name: float(tuning.nll_loss(p, batch, model=model))
+        for name, p in (("start", p0), ("fitted", fitted),
+                        ("hand_tuned", eskf.NoiseParams.from_imu_noise(KITTI_FILTER_NOISE)))
+    }  # fmt: skip
+    noise = fitted.to_imu_noise()
+    heldout = {
+        name: kitti_eskf(data, noise=n, sigma=sigma, score_after=split)
+        for name, n in (("fitted", noise), ("hand_tuned", KITTI_FILTER_NOISE), ("start", start))
+    }
+    return {
+        "split_s": split,
+        "fitted": {k: float(v) for k, v in noise._asdict().items()},
+        "nll": nll,
+        "heldout": heldout,
+        "seconds": time.perf_counter() - t0,
+    }

@@ -87,3 +87,36 @@ def test_kitti_gps_eskf_beats_raw_gps(shared_data, kitti_data):
     assert r["vs_cam0"]["pairs"] > 4400
     assert r["vs_cam0"]["rmse"] < 0.878
     assert r["vs_imu"]["rmse"] < 0.878
+
+
+@pytest.mark.slow  # L-BFGS through the ESKF over half the drive (~23 000 IMU steps)
+def test_kitti_imu_noise_fitted_by_nll_replaces_the_hand_tuned_inflation(shared_data, kitti_data):
+    """Issue 16's real-data check: the four IMU densities fitted by the innovation likelihood on
+    the first half of KITTI 00 (no ground truth), from gtsam's sigmas as given (with which the
+    gated filter loses lock: observed 36 of 469 fixes kept, 16 km ATE), keep every fix of the
+    whole drive and score on the second half as the hand-tuned 30x inflation does (observed
+    with 40 steps: 0.679 against 0.676 m vs cam0; a fitted training NLL of -1.93 per fix against
+    the hand-tuned -1.30). Asserted: a better training likelihood than both, every fix kept,
+    and a held-out ATE within 10 % of the hand-tuned filter's."""
+    r = kitti_gps.kitti_noise_fit(kitti_data, steps=40)
+    nll, held = r["nll"], r["heldout"]
+    assert nll["fitted"] < nll["hand_tuned"] < nll["start"]
+    assert held["start"]["accepted"] < 100  # the starting densities lose lock
+    fit, hand = held["fitted"], held["hand_tuned"]
+    assert fit["finite"] and fit["accepted"] >= fit["fixes"] - 4
+    assert fit["vs_cam0"]["rmse"] < 1.1 * hand["vs_cam0"]["rmse"]
+
+
+@pytest.mark.slow
+def test_euroc_imu_noise_fitted_on_20_s(shared_data, euroc_data):
+    """The IMU densities fitted by the likelihood on V1_02's first 20 s (2 Hz pose updates):
+    a better training likelihood than the ADIS16448 preset, and on the 19 held-out seconds a
+    filter that is finite, accepts every update and estimates the gyro bias to 1e-3 rad/s.
+    Observed: the fit raises the gyro density 13x and the held-out NIS falls to 1.96 (mean,
+    6 expected; preset 6.95), so the fit over-inflates on so short a record (README)."""
+    r = euroc_bias.euroc_noise_fit(euroc_data, steps=40)
+    assert r["nll"]["fitted"] < r["nll"]["preset"]
+    fitted = r["runs"]["fitted"]
+    assert fitted["finite"] and fitted["accepted"] == fitted["updates"]
+    assert fitted["gyro_bias_error_max"] < 1e-3
+    assert 0.5 < fitted["nis_mean"] < 12.0
