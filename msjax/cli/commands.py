@@ -131,6 +131,24 @@ def _persistent_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
+def load_params(path: str | None) -> Any:
+    """`--params FILE` read (`msjax.vio.params.load`), None when not given.
+
+    Raises:
+        InputError: no such file, or not a parameter file (one line naming it).
+    """
+    if path is None:
+        return None
+    from msjax.vio import params as vio_params
+
+    if not os.path.isfile(path):
+        raise InputError(f"--params {path}: no such file")
+    try:
+        return vio_params.load(path)
+    except ValueError as e:
+        raise InputError(f"--params {path}: {one_line(e)}") from None
+
+
 def _params_line(path: str | None, params: Any, seq: Any) -> str:
     """The line above `msjax run`'s table saying which filter parameters ran."""
     if params is None:
@@ -159,16 +177,7 @@ def run(args: argparse.Namespace) -> int:
     for flag, folder in (("--euroc", args.euroc), ("--kitti", args.kitti)):
         if folder is not None and not os.path.isdir(folder):
             raise InputError(f"{flag} {folder}: not a folder")
-    params = None
-    if args.params is not None:
-        from msjax.vio import params as vio_params
-
-        if not os.path.isfile(args.params):
-            raise InputError(f"--params {args.params}: no such file")
-        try:
-            params = vio_params.load(args.params)
-        except ValueError as e:
-            raise InputError(f"--params {args.params}: {one_line(e)}") from None
+    params = load_params(args.params)
     # Outputs are checked before the work: a long run never ends with an error about them.
     inputs = [args.euroc, args.kitti, args.params]
     files.check_output_dir(args.out, command="run", overwrite=args.overwrite, inputs=inputs)

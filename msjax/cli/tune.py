@@ -167,7 +167,7 @@ def _configs(values: list[str] | None) -> list[str]:
 def run_command(args: argparse.Namespace) -> int:
     """Run `msjax tune` from parsed arguments (module note); returns 0."""
     from msjax import files
-    from msjax.cli.args import one_line
+    from msjax.cli.commands import load_params
 
     train = _names(args.sequences, args.seed, "--sequences")
     hold = _names(args.holdout, args.seed, "--holdout")
@@ -190,16 +190,7 @@ def run_command(args: argparse.Namespace) -> int:
             raise InputError(f"--fit {args.fit!r}: valid groups are {', '.join(tune.GROUPS)}")
         if "network" in groups and args.model != "heteroscedastic":
             raise InputError("--fit network needs --model heteroscedastic")
-    start = None
-    if args.params is not None:
-        from msjax.vio import params as vio_params
-
-        if not os.path.isfile(args.params):
-            raise InputError(f"--params {args.params}: no such file")
-        try:
-            start = vio_params.load(args.params)
-        except ValueError as e:
-            raise InputError(f"--params {args.params}: {one_line(e)}") from None
+    start = load_params(args.params)
     inputs = [*euroc_train, *euroc_hold, args.params]
     out = files.check_output_file(args.out, what="--out", inputs=inputs,
                                   overwrite=args.overwrite or _own_params(args.out))  # fmt: skip
@@ -320,7 +311,8 @@ def format_summary(summary: dict[str, Any]) -> str:
     p = summary["params"]
     lines = [
         f"msjax tune: {summary['model']} model, fitted {', '.join(summary['fit'])} on "
-        f"{len(summary['train'])} sequence-configurations in {summary['seconds']:.1f} s",
+        f"{len(summary['train'])} training run(s) (sequence x configuration) in "
+        f"{summary['seconds']:.1f} s",
         f"  train loss    {f(summary['initial_loss'])} -> {f(summary['final_loss'])}",
         f"  holdout loss  {f(summary['holdout_initial'])} -> {f(summary['holdout_final'])}"
         f"  (best at step {summary['best_step']} of {summary['steps']})",
