@@ -18,7 +18,9 @@ Sequences: synthetic grid names, each optionally `NAME@SEED` for another world s
 the VO noise model: `hessian` (the BA covariance; fits the IMU noise and initial sigmas),
 `scaled` (also one factor per modality) or `heteroscedastic` (also a network on per-pair
 features, `msjax.vio.noise`); `--fit` overrides what is fitted (`msjax.vio.tune.GROUPS`).
-`--loss` is a kind (`ate`, `log_ate`, `rpe`, `nll`) or weighted kinds, `log_ate,nll:0.1`.
+`--loss` is a kind (`ate`, `log_ate`, `rpe`, `nll`, `vo_nll`) or weighted kinds,
+`log_ate,nll:0.1`; `vo_nll` alone (the VO errors' likelihood against the true motions) runs
+without the filter, hundreds of steps a second.
 """
 
 import argparse
@@ -77,7 +79,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="what to fit, comma-separated among imu, initial, scale, network "
                    "(default: the model's)")
     p.add_argument("--loss", default="ate",
-                   help="ate, log_ate, rpe, nll, or weighted kinds such as log_ate,nll:0.1 (ate)")
+                   help="ate, log_ate, rpe, nll, vo_nll, or weighted kinds such as log_ate,nll:0.1 "
+                   "(ate)")
     p.add_argument("--steps", type=int_range(0, 100_000), default=100,
                    help="Adam steps (100)")
     p.add_argument("--lr", type=finite_float(0.0, 10.0, above=True), default=1e-2,
@@ -86,6 +89,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="steps between hold-out evaluations (10)")
     p.add_argument("--width", type=positive_int, default=16,
                    help="hidden units of the heteroscedastic network (16)")
+    p.add_argument("--inflate-only", action="store_true",
+                   help="the heteroscedastic network never shrinks the BA covariance")
     p.add_argument("--params", default=None, metavar="FILE",
                    help="start from these parameters (msjax.vio.params.save; default: the "
                    "preset of the data's IMU)")
@@ -271,7 +276,8 @@ def _fit(args, train, hold, euroc_train, euroc_hold, configs, kind, groups, star
             raise InputError("--model heteroscedastic: no training pair measures, so there is "
                              "nothing to learn the noise from")  # fmt: skip
         params = params.replace(vo_noise=noise.HeteroscedasticNoise.init(
-            jax.random.key(args.seed), feats, width=args.width))  # fmt: skip
+            jax.random.key(args.seed), feats, width=args.width,
+            inflate_only=args.inflate_only))  # fmt: skip
 
     def show(entry):
         if args.quiet:

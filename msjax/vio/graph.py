@@ -44,7 +44,7 @@ from msjax.filters.error_state import initial_state
 from msjax.filters.gate import chi2_ppf
 from msjax.filters.measurements import RelativePose
 from msjax.filters.state import NominalState
-from msjax.geometry import se3
+from msjax.geometry import quaternion, se3, so3
 from msjax.geometry.alignment import umeyama
 from msjax.geometry.camera import PinholeCamera
 from msjax.geometry.ransac import pnp_ransac
@@ -62,7 +62,7 @@ from msjax.vio.vo_runner import (
     resolved_vo_options,
 )
 
-LOSSES = ("ate", "log_ate", "rpe", "nll")
+LOSSES = ("ate", "log_ate", "rpe", "nll", "vo_nll")
 
 UNMEASURED_VARIANCE = 1e6
 """Covariance (m², rad²) of a pair that does not measure (never used: its row is masked)."""
@@ -271,8 +271,6 @@ def _ate(est: Estimate, batch: VioBatch) -> Array:
 
 
 def _relative_translations(positions: Array, quaternions: Array) -> Array:
-    from msjax.geometry import quaternion
-
     r = quaternion.to_matrix(quaternions[:-1])
     return jnp.einsum("kji,kj->ki", r, positions[1:] - positions[:-1])
 
@@ -294,7 +292,53 @@ def _log_ate(est: Estimate, batch: VioBatch) -> Array:
     return jnp.log(_ate(est, batch))
 
 
-_LOSS_FNS = {"ate": _ate, "log_ate": _log_ate, "rpe": _rpe, "nll": _nll}
+def true_motions(batch: VioBatch) -> Float[Array, "p 6"]:
+    """The ground-truth body motions between consecutive frames, `[t_b, Log R_b]` (the
+    `RelativePose` measurement a perfect VO would give)."""
+    r = quaternion.to_matrix(batch.groundtruth_quaternions)
+    p = batch.groundtruth_positions
+    t_b = jnp.einsum("kji,kj->ki", r[:-1], p[1:] - p[:-1])
+    r_b = jnp.einsum("kji,kjl->kil", r[:-1], r[1:])
+    return jnp.concatenate([t_b, so3.log(r_b)], axis=-1)
+
+
+def vo_nll(
+    z: Float[Array, "p s 6"],
+    covariance: Float[Array, "p s 6 6"],
+    measured: Bool[Array, "p s"],
+    batch: VioBatch,
+) -> Float[Array, ""]:
+    """The Gaussian negative log-likelihood of the VO measurements' errors against the true
+    body motions (`true_motions`), per measured row, without the constant `3 log 2π`: the
+    direct fit of a measurement-noise model (it needs ground truth, not the filter). The error
+    is the `RelativePose` residual: translation difference and right rotation error."""
+    truth = true_motions(batch)[:, None]
+    e_t = z[..., :3] - truth[..., :3]
+    e_r = so3.log(jnp.einsum("psji,psjk->psik", so3.exp(truth[..., 3:]), so3.exp(z[..., 3:])))
+    e = jnp.concatenate([e_t, e_r], axis=-1)
+    eye = jnp.eye(6, dtype=covariance.dtype)
+    cov = jnp.where(measured[..., None, None], covariance, eye)
+    chol = jnp.linalg.cholesky(cov)
+    white = jax.scipy.linalg.solve_triangular(chol, e[..., None], lower=True)[..., 0]
+    log_det = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
+    terms = jnp.where(measured, 0.5 * (jnp.sum(white**2, axis=-1) + log_det), 0.0)
+    return jnp.sum(terms) / jnp.maximum(jnp.sum(measured), 1).astype(terms.dtype)
+
+
+def measurement_loss(
+    params: VioParams, batch: VioBatch, measurements: Measurements
+) -> Float[Array, ""]:
+    """`vo_nll` of the noise model `params` on precomputed `measure(batch)`, without the
+    filter (what `msjax.vio.tune.fit` runs for the loss "vo_nll")."""
+    r = noise_covariance(params, measurements, tuple(s.modality for s in batch.slots))
+    return vo_nll(measurements.z, r, measurements.measured, batch)
+
+
+def _vo_nll(est: Estimate, batch: VioBatch) -> Array:
+    return vo_nll(est.measurements, est.measurement_covariance, est.measured, batch)
+
+
+_LOSS_FNS = {"ate": _ate, "log_ate": _log_ate, "rpe": _rpe, "nll": _nll, "vo_nll": _vo_nll}
 
 
 def gate_fraction(est: Estimate, probability: float = 0.95) -> Float[Array, ""]:
@@ -312,8 +356,9 @@ def estimate_loss(
 ) -> Float[Array, ""]:
     """A scalar loss of an `Estimate` of `batch` (module note): "ate" (m), "log_ate" (its
     natural log: a mean over sequences is the log of their geometric mean), "rpe" (m per frame
-    pair), "nll" (per used measurement row, without the constant `3 log 2π`) or weights of
-    kinds, a mapping or (hashable, for a static `jit` argument) a tuple of (kind, weight)."""
+    pair), "nll" (per used measurement row, without the constant `3 log 2π`), "vo_nll"
+    (`vo_nll`: the VO errors' likelihood against the true motions) or weights of kinds, a
+    mapping or (hashable, for a static `jit` argument) a tuple of (kind, weight)."""
     weights = {kind: 1.0} if isinstance(kind, str) else dict(kind)
     unknown = sorted(set(weights) - set(LOSSES))
     if unknown or not weights:

@@ -140,12 +140,14 @@ class HeteroscedasticNoise(eqx.Module):
             the last one zero at init.
         feature_mean, feature_std: (NUM_FEATURES,) the training features' statistics.
         max_log_factor: the bound U of `u = U tanh(raw / U)` (static).
+        inflate_only: `u = max(u, 0)`, never below the BA covariance (static).
     """
 
     layers: tuple[eqx.nn.Linear, ...]
     feature_mean: Float[Array, " f"]
     feature_std: Float[Array, " f"]
     max_log_factor: float = eqx.field(static=True, default=MAX_LOG_FACTOR)
+    inflate_only: bool = eqx.field(static=True, default=False)
 
     @classmethod
     def init(
@@ -156,11 +158,12 @@ class HeteroscedasticNoise(eqx.Module):
         width: int = 16,
         depth: int = 2,
         max_log_factor: float = MAX_LOG_FACTOR,
+        inflate_only: bool = False,
     ) -> "HeteroscedasticNoise":
         """A model that starts as the plain Hessian covariance (zero last layer), `depth`
         hidden layers of `width` units, normalised by the statistics of `features` (training
         pairs, e.g. `graph.measure(batch).features` of the measured pairs; None: mean 0,
-        scale 1)."""
+        scale 1); `inflate_only` keeps the BA covariance as a floor."""
         if width < 1 or depth < 0:
             raise ValueError(f"need width >= 1 and depth >= 0, got {width}, {depth}")
         dtype = jnp.result_type(float)
@@ -182,7 +185,7 @@ class HeteroscedasticNoise(eqx.Module):
             mean, std = f.mean(axis=0), f.std(axis=0)
             std = np.where(std > 1e-9, std, 1.0)
         return cls(tuple(layers), jnp.asarray(mean, dtype), jnp.asarray(std, dtype),
-                   max_log_factor)  # fmt: skip
+                   max_log_factor, inflate_only)  # fmt: skip
 
     def log_factors(self, features: Float[Array, " f"]) -> Float[Array, " 2"]:
         """`(u_t, u_r)` of one pair's features."""
@@ -192,7 +195,10 @@ class HeteroscedasticNoise(eqx.Module):
         for layer in self.layers[:-1]:
             x = jnp.tanh(layer(x))
         bound = self.max_log_factor
-        return bound * jnp.tanh(self.layers[-1](x) / bound)
+        u = bound * jnp.tanh(self.layers[-1](x) / bound)
+        # Inflation only: the BA Hessian's covariance (the Cramér-Rao bound of the pixel noise
+        # model) as a floor.
+        return jnp.maximum(u, 0.0) if self.inflate_only else u
 
     def __call__(
         self, features: Float[Array, " f"], covariance: Float[Array, "6 6"]
@@ -206,7 +212,8 @@ class HeteroscedasticNoise(eqx.Module):
         """The hyperparameters `like` needs to rebuild the structure (saved with it)."""
         depth = len(self.layers) - 1
         width = self.layers[0].out_features if depth else 0
-        return {"width": int(width), "depth": depth, "max_log_factor": self.max_log_factor}
+        return {"width": int(width), "depth": depth, "max_log_factor": self.max_log_factor,
+                "inflate_only": self.inflate_only}  # fmt: skip
 
 
 def like(config: dict[str, Any]) -> HeteroscedasticNoise:
@@ -216,4 +223,5 @@ def like(config: dict[str, Any]) -> HeteroscedasticNoise:
     return HeteroscedasticNoise.init(
         jax.random.key(0), width=max(1, int(config["width"])), depth=depth,
         max_log_factor=float(config["max_log_factor"]),
+        inflate_only=bool(config.get("inflate_only", False)),
     )  # fmt: skip

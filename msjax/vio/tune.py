@@ -107,8 +107,12 @@ def _measure_all(stacks: list[graph.VioBatch]) -> list[graph.Measurements]:
 
 
 def _per_sequence(params: VioParams, stack: graph.VioBatch, meas: graph.Measurements, kind):
+    weights = {kind: 1.0} if isinstance(kind, str) else dict(kind)
+
     def one(x):
         b, m = x
+        if set(weights) == {"vo_nll"}:  # the measurements' likelihood alone: no filter
+            return weights["vo_nll"] * graph.measurement_loss(params, b, m)
         return graph.estimate_loss(graph.estimate(params, b, m), b, kind)
 
     # One sequence after the other: on CPU the filter's `lax.cond` then runs an update only at

@@ -47,6 +47,15 @@ def test_an_initialised_model_is_the_hessian_covariance_and_stays_positive_defin
     np.testing.assert_allclose(out, np.asarray(r) * np.outer(d, d), rtol=1e-12)
     corr = lambda c: c / np.sqrt(np.outer(np.diag(c), np.diag(c)))  # noqa: E731
     np.testing.assert_allclose(corr(out), corr(np.asarray(r)), rtol=1e-10)
+    # Inflation only: the same factors floored at 1 (u >= 0).
+    import dataclasses
+
+    down = eqx.tree_at(lambda m: m.layers[-1].bias, model, jnp.asarray([-3.0, -1.0]))
+    floored = dataclasses.replace(down, inflate_only=True)
+    f0 = jnp.asarray(feats[0])
+    assert np.all(np.asarray(down.log_factors(f0)) < 0)
+    np.testing.assert_array_equal(np.asarray(floored.log_factors(f0)), 0.0)
+    np.testing.assert_array_equal(floored(f0, r), r)
 
 
 def test_features_are_finite_named_and_differentiable():
@@ -100,7 +109,12 @@ def test_params_with_a_noise_model_save_load_and_describe_it(tmp_path):
     for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(q), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert p.as_dict()["vo_noise"] == {"model": "heteroscedastic", "width": 4, "depth": 2,
-                                       "max_log_factor": noise.MAX_LOG_FACTOR}  # fmt: skip
+                                       "max_log_factor": noise.MAX_LOG_FACTOR,
+                                       "inflate_only": False}  # fmt: skip
+    # The floor travels too.
+    floor = noise.HeteroscedasticNoise.init(jax.random.key(2), width=4, inflate_only=True)
+    q = vp.load(vp.save(tmp_path / "floor.eqx", p.replace(vo_noise=floor)))
+    assert q.vo_noise is not None and q.vo_noise.inflate_only
     assert vp.for_source("msjax.data.synthetic").as_dict()["vo_noise"] is None
     # Without a model the file is as before and loads without one.
     assert vp.load(vp.save(tmp_path / "plain.eqx", vp.for_source("euroc"))).vo_noise is None
@@ -122,3 +136,32 @@ def test_trainable_marks_exactly_the_chosen_groups():
         tune.trainable(p, ("gate",))
     with pytest.raises(ValueError, match="needs params.vo_noise"):
         tune.trainable(vp.for_source("euroc"), ("network",))
+
+
+def test_vo_nll_is_the_gaussian_likelihood_of_the_errors_against_the_true_motions():
+    """`graph.vo_nll` on a straight 3-frame path: the true body motions from the ground truth,
+    a known error and covariance give 0.5 (eᵀR⁻¹e + log det R) per measured row, and an
+    unmeasured row counts for nothing."""
+    from msjax.filters.state import make_state
+    from msjax.geometry import quaternion
+    from msjax.vio import graph
+
+    yaw = jnp.asarray([0.0, 0.1, 0.3])
+    quats = quaternion.exp(jnp.stack([jnp.zeros(3), jnp.zeros(3), yaw], axis=-1))
+    pos = jnp.asarray([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.5, 0.0]])
+    batch = graph.VioBatch(
+        jnp.full(4, 0.1), jnp.zeros((4, 3)), jnp.zeros((4, 3)), jnp.asarray([1, 3]), (),
+        make_state(pos[0], quats[0]), pos, quats, jnp.asarray([0.0, 0.2, 0.4]),
+    )  # fmt: skip
+    truth = np.asarray(graph.true_motions(batch))
+    np.testing.assert_allclose(truth[0], [1.0, 0, 0, 0, 0, 0.1], atol=1e-12)
+    r1 = np.array([[np.cos(0.1), -np.sin(0.1)], [np.sin(0.1), np.cos(0.1)]])
+    np.testing.assert_allclose(truth[1, :2], r1.T @ [1.0, 0.5], atol=1e-12)
+    np.testing.assert_allclose(truth[1, 3:], [0, 0, 0.2], atol=1e-12)
+    err = np.array([0.01, -0.02, 0.0, 0.0, 0.0, 0.003])
+    z = jnp.asarray((truth + err)[:, None])  # (2, 1, 6): the same error on both pairs
+    sig = np.array([0.02, 0.02, 0.02, 0.01, 0.01, 0.01])
+    cov = jnp.asarray(np.broadcast_to(np.diag(sig**2), (2, 1, 6, 6)))
+    measured = jnp.asarray([[True], [False]])
+    want = 0.5 * (np.sum((err / sig) ** 2) + np.sum(np.log(sig**2)))
+    np.testing.assert_allclose(float(graph.vo_nll(z, cov, measured, batch)), want, rtol=1e-9)
