@@ -50,8 +50,9 @@ def main() -> None:
                  "imu_steps": int(batch.dt.shape[0])}  # fmt: skip
     res["estimate"] = _first_and_warm(jax.jit(graph.estimate), params, batch)
     res["grad"] = _first_and_warm(jax.jit(jax.grad(graph.loss)), params, batch)
-    meas = jax.jit(graph.measure)(batch)
-    res["measure"] = _first_and_warm(jax.jit(graph.measure), batch)
+    measure = jax.jit(graph.measure)
+    res["measure"] = _first_and_warm(measure, batch)
+    meas = measure(batch)
 
     def fixed(p, m):
         return graph.estimate_loss(graph.estimate(p, batch, m), batch, "ate")
