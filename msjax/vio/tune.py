@@ -17,6 +17,7 @@ fitted (the gate is a step).
 `msjax tune` (`msjax.cli.tune`) is the command around it.
 """
 
+import functools
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
@@ -171,21 +172,23 @@ def fit(
     train_stacks, hold_stacks = group_batches(train), group_batches(holdout)
     train_meas, hold_meas = _measure_all(train_stacks), _measure_all(hold_stacks)
 
-    @jax.jit
-    def train_loss(p):
-        return _mean_loss(p, train_stacks, train_meas, kind)
+    # The sequences go in as arguments, not as constants of the compiled programs (constants
+    # of this size make XLA's compile and run far slower).
+    mean_loss = jax.jit(functools.partial(_mean_loss, kind=kind))
 
-    @jax.jit
+    def train_loss(p):
+        return mean_loss(p, train_stacks, train_meas)
+
     def hold_loss(p):
-        return _mean_loss(p, hold_stacks, hold_meas, kind)
+        return mean_loss(p, hold_stacks, hold_meas)
 
     opt = optax.adam(learning_rate)
     fitted, fixed = eqx.partition(params, spec)
 
     @jax.jit
-    def step(fitted, state):
+    def step(fitted, fixed, state, stacks, meas):
         def f(x):
-            return _mean_loss(eqx.combine(x, fixed), train_stacks, train_meas, kind)
+            return _mean_loss(eqx.combine(x, fixed), stacks, meas, kind)
 
         value, grad = jax.value_and_grad(f)(fitted)
         # The -inf of an exactly known initial sigma has a zero gradient; keep it out of Adam.
@@ -215,7 +218,7 @@ def fit(
 
         bar = tqdm(total=steps, desc="tune", unit="step")
     for k in range(1, steps + 1):
-        fitted, state, _ = step(fitted, state)
+        fitted, state, _ = step(fitted, fixed, state, train_stacks, train_meas)
         if bar is not None:
             bar.update(1)
         if k % eval_every == 0 or k == steps:
