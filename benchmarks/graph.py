@@ -54,11 +54,11 @@ def main() -> None:
     res["measure"] = _first_and_warm(measure, batch)
     meas = measure(batch)
 
-    def fixed(p, m):
-        return graph.estimate_loss(graph.estimate(p, batch, m), batch, "ate")
+    def fixed(p, b, m):  # the batch as an argument, not a constant of the program
+        return graph.estimate_loss(graph.estimate(p, b, m), b, "ate")
 
-    res["filter_only"] = _first_and_warm(jax.jit(fixed), params, meas)
-    res["filter_only_grad"] = _first_and_warm(jax.jit(jax.grad(fixed)), params, meas)
+    res["filter_only"] = _first_and_warm(jax.jit(fixed), params, batch, meas)
+    res["filter_only_grad"] = _first_and_warm(jax.jit(jax.grad(fixed)), params, batch, meas)
     res["ratio_grad_forward"] = res["grad"]["warm_s"] / res["estimate"]["warm_s"]
     res["ratio_filter_grad_forward"] = (
         res["filter_only_grad"]["warm_s"] / res["filter_only"]["warm_s"]
