@@ -1,9 +1,10 @@
-"""Filters layer: navigation state and retraction, IMU model and simulation, strapdown INS, ESKF.
+"""Filters layer: navigation state and retraction, IMU model and simulation, strapdown INS, ESKF
+and its RTS smoother.
 
 Imports only `msjax.geometry` (STYLE.md "Layout").
 """
 
-from msjax.filters import eskf, gate, imu, ins, measurements, preintegration, state
+from msjax.filters import eskf, gate, imu, ins, measurements, preintegration, smoother, state
 from msjax.filters.eskf import (
     FilterState,
     NoiseParams,
@@ -51,6 +52,7 @@ __all__ = [
     "bias_corrected",
     "preintegrate",
     "preintegration",
+    "smoother",
     "ADIS16448",
     "ERROR_DIM",
     "GRAVITY",

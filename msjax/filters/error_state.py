@@ -88,7 +88,7 @@ def symmetrize(p: Array) -> Array:
     return 0.5 * (p + p.T)
 
 
-def _clone_map(dtype) -> Array:
+def clone_map(dtype) -> Array:
     """(24, 24) J with `δx' = J δx`: identity, except the clone rows copy (δp, δθ)."""
     j = jnp.eye(DIM, dtype=dtype)
     j = j.at[CP].set(jnp.eye(DIM, dtype=dtype)[P])
@@ -202,7 +202,7 @@ def clone(fs: FilterState) -> FilterState:
     `P <- J P Jᵀ` with J the identity whose clone rows select (δp, δθ) (Roumeliotis &
     Burdick 2002, eq. 12).
     """
-    j = _clone_map(fs.covariance.dtype)
+    j = clone_map(fs.covariance.dtype)
     return FilterState(fs.nominal, fs.nominal.position, fs.nominal.quaternion,
                        symmetrize(j @ fs.covariance @ j.T))
 

@@ -78,7 +78,8 @@ from msjax.status import Code, Flags
 # of this module's API.
 __all__ = [
     "AB", "CP", "CTH", "DIM", "G", "GATED", "IMU_SKIPPED", "P", "TH", "UNUSABLE", "V", "WB",
-    "FilterState", "FilterStatus", "Model", "NoiseParams", "RunInputs", "RunOutputs", "UpdateInfo",
+    "FilterState", "FilterStatus", "Model", "NoiseParams", "RunInputs", "RunOutputs",
+    "SmootherTerms", "UpdateInfo",
     "analytic_reset_jacobian", "analytic_transition_jacobian", "check_timestamps", "clone",
     "initial_state", "inject", "make_inputs", "measurement_jacobian", "predict",
     "process_noise", "reset", "reset_jacobian", "run", "run_jit", "scatter",
@@ -127,6 +128,21 @@ class Model(Protocol):
     def residual(self, z: Array, prediction: Array) -> Array: ...
 
 
+class SmootherTerms(NamedTuple):
+    """Per step of `run(..., smoother=True)`, what `smoother.smooth` needs.
+
+    Attributes:
+        predicted: `FilterState` (leading (n,) axis) after the step's prediction.
+        updated: after its measurement updates, before its clone.
+        transition: (n, 24, 24) the error-state transition `Φ` from the last knot (a step with
+            a measurement or a clone, after its clone) to the step's prediction.
+    """
+
+    predicted: FilterState
+    updated: FilterState
+    transition: Float[Array, "n 24 24"]
+
+
 class RunOutputs(NamedTuple):
     """Per-step results of `run`.
 
@@ -146,6 +162,7 @@ class RunOutputs(NamedTuple):
             `FilterStatus.counts(status)` counts the steps per flag, `FilterStatus.check`
             raises on the flags a caller does not accept.
         final: the `FilterState` after the last step.
+        smoother: None, or with `run(..., smoother=True)` the `SmootherTerms` per step.
     """
 
     states: NominalState
@@ -157,6 +174,7 @@ class RunOutputs(NamedTuple):
     log_det: Float[Array, "n ..."]
     status: Int[Array, " n"]
     final: FilterState
+    smoother: SmootherTerms | None = None
 
 
 # --------------------------------------------------------------------------- helpers
@@ -223,7 +241,7 @@ def _predict(
     cov = symmetrize(fx @ fs.covariance @ fx.T + process_noise(params, dt, dtype))
     new = FilterState(nominal, fs.clone_position, fs.clone_quaternion, cov)
     ok = ok & _all_finite(new)
-    return _select(ok, new, fs), ok
+    return _select(ok, new, fs), ok, fx
 
 
 def predict(
@@ -339,7 +357,7 @@ def run(
     params: NoiseParams, inputs: RunInputs, initial: FilterState, *, model: Model,
     gate: float | Float[ArrayLike, ""] | None = None, method: str = "euler",
     imu_limits: tuple[Float[ArrayLike, ""], Float[ArrayLike, ""]] | None = None,
-    hold_skipped: bool = False,
+    hold_skipped: bool = False, smoother: bool = False,
 ) -> RunOutputs:
     """The ESKF over n IMU samples as one `lax.scan` (DESIGN.md §5).
 
@@ -367,6 +385,8 @@ def run(
             and the step is propagated, still flagged `IMU_SKIPPED`; without it the step is
             not propagated, so the estimate falls `dt` behind its timestamps (a lag of `v dt`
             per skipped sample). Euler only: with `"rk4"` a bad sample in the stencil skips.
+        smoother: (static) also return per step what `msjax.filters.smoother.smooth` needs,
+            `RunOutputs.smoother` (three (24, 24) matrices per step).
 
     Returns:
         `RunOutputs`. Pure, jit-able, `vmap`-able over params / inputs / initial, and
@@ -410,15 +430,18 @@ def run(
         held0 = jnp.zeros((0,), dtype)
 
     def body(carry, step):
-        fs, held = carry
+        fs, held, phi = carry
         dt, gyro, accel, z, z_cov, has, do_clone, nxt = step
         sample_ok = jnp.asarray(True)
         if hold_skipped:
             sample_ok = usable(gyro, accel)
             held = jnp.where(sample_ok, jnp.concatenate([gyro, accel]).astype(dtype), held)
             gyro, accel = held[:3], held[3:]
-        fs, imu_ok = _predict(fs, gyro, accel, dt, params, nxt if method == "rk4" else None,
-                              imu_limits)
+        fs, imu_ok, fx = _predict(fs, gyro, accel, dt, params,
+                                  nxt if method == "rk4" else None, imu_limits)
+        if smoother:  # the transition since the last knot, identity over a skipped step
+            phi = jnp.where(imu_ok, fx, jnp.eye(DIM, dtype=dtype)) @ phi
+            predicted = fs
         imu_ok = imu_ok & sample_ok
         has = jnp.asarray(has, bool)
 
@@ -447,16 +470,25 @@ def run(
             info = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *infos)
         else:
             fs, info, code = measure(fs, z, z_cov, has)
+        terms: tuple[SmootherTerms, ...] = ()
+        if smoother:
+            terms = (SmootherTerms(predicted, fs, phi),)
+            # A knot (a measurement or a clone) starts the next interval's transition.
+            knot = jnp.any(has) | jnp.asarray(do_clone, bool)
+            phi = jnp.where(knot, jnp.eye(DIM, dtype=dtype), phi)
         fs = lax.cond(jnp.asarray(do_clone, bool), clone, lambda fs: fs, fs)
         status = code | jnp.where(imu_ok, 0, IMU_SKIPPED).astype(jnp.int32)
         p = fs.covariance
         out = (fs.nominal, jnp.diagonal(p), p[pose_index][:, pose_index], info.nis,
-               info.accepted, info.innovation, info.log_det, status)
-        return (fs, held), out
+               info.accepted, info.innovation, info.log_det, status, *terms)
+        return (fs, held, phi), out
 
-    (final, _), outs = lax.scan(body, (initial, held0), (*inputs, later), length=n)
-    states, diag, pose_cov, nis, accepted, innovations, log_det, status = outs
-    return RunOutputs(states, diag, pose_cov, nis, accepted, innovations, log_det, status, final)
+    phi0 = jnp.eye(DIM, dtype=dtype) if smoother else jnp.zeros((0,), dtype)
+    (final, _, _), outs = lax.scan(body, (initial, held0, phi0), (*inputs, later), length=n)
+    states, diag, pose_cov, nis, accepted, innovations, log_det, status = outs[:8]
+    terms = outs[8] if smoother else None
+    return RunOutputs(states, diag, pose_cov, nis, accepted, innovations, log_det, status, final,
+                      terms)
 
 
 run_jit = eqx.filter_jit(run)
