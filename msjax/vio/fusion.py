@@ -6,6 +6,8 @@ measurement rows padded to buckets, so runs of similar length share one compilat
 `eskf.run_jit` with the parameters of `msjax.vio.params.VioParams`.
 """
 
+import dataclasses
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import jax
@@ -16,9 +18,10 @@ from msjax.data.sequence import Trajectory
 from msjax.filters import eskf, ins, measurements
 from msjax.filters import inputs as inputs_module
 from msjax.filters.gate import chi2_ppf
+from msjax.vio import graph, noise
 from msjax.vio import params as vio_params
 from msjax.vio.frames import Frames, initial_nominal, start_pose
-from msjax.vio.params import VioParams
+from msjax.vio.params import MODALITIES, VioParams
 from msjax.vio.visual import VisualMeasurements, chain_with_covariance, fill_constant_velocity
 
 MODELS = ("relative", "absolute")
@@ -92,12 +95,13 @@ class FilterResult(NamedTuple):
         trajectory: N poses at the frame times.
         counts: measurement counts (given, used, gated, unusable, skipped per slot; IMU steps
             skipped).
-        outputs: the raw `eskf.RunOutputs` (two slots; padded with skipped steps at the end).
+        outputs: the relative model's `graph.Estimate` or the absolute model's
+            `eskf.RunOutputs` (two slots; padded with skipped rows and steps at the end).
     """
 
     trajectory: Trajectory
     counts: dict[str, Any]
-    outputs: eskf.RunOutputs
+    outputs: "graph.Estimate | eskf.RunOutputs"
 
 
 def run_filter(
@@ -106,61 +110,60 @@ def run_filter(
     *,
     model: str = "relative",
     params: VioParams | None = None,
+    modalities: Sequence[str] | None = None,
 ) -> FilterResult:
     """The ESKF on the IMU with one measurement slot per VO source (module docstring).
 
     Args:
         fr: `prepare`d frames.
-        slots: one `VisualMeasurements` per slot (two for "union"), their covariances as the
-            EKF is to take them (`scale_measurements` applies `params.vo_variance_scale`).
+        slots: one `VisualMeasurements` per slot (two for "union").
         model: "relative" (cloning, default) or "absolute" (chained VO pose).
-        params: IMU noise, initial standard deviations and gate (`msjax.vio.params`; None:
-            the defaults of the frames' data source, `params.for_source`).
+        params: IMU noise, initial standard deviations, gate and VO noise model
+            (`msjax.vio.params`; None: the defaults of the frames' data source,
+            `params.for_source`).
+        modalities: the slots' modalities (`params.MODALITIES`): the learned noise model
+            `params.vo_noise` and each modality's `vo_variance_scale` are applied to the slots'
+            covariances, as `msjax.vio.graph.noise_covariance` (`run_sequence` passes the
+            back-end's measurements so). None: the covariances are taken as given (already
+            scaled, e.g. by `scale_measurements`).
+
+    The relative model is `msjax.vio.graph.fuse`, the filter half of `graph.estimate`, on the
+    slots' measurements (IMU steps and rows padded to their buckets, always `SLOTS` slots, so
+    every configuration and similar lengths share one compilation).
     """
     if model not in MODELS:
         raise ValueError(f"model must be one of {MODELS}, got {model!r}")
     params = vio_params.for_source(fr.source) if params is None else params
-    sig = np.asarray(params.initial_sigma(), np.float64)
-    local = fr.imu_index - fr.imu_index[0]
-    steps = local[1:] - 1  # step after which frame j + 1 is reached
     if not 1 <= len(slots) <= SLOTS:
         raise ValueError(f"need 1 to {SLOTS} measurement slots, got {len(slots)}")
-    # Always SLOTS slots (unused ones empty): every configuration shares one compilation.
+    if modalities is not None and len(modalities) != len(slots):
+        raise ValueError(f"{len(modalities)} modalities for {len(slots)} slots")
+    local = fr.imu_index - fr.imu_index[0]
+    steps = local[1:] - 1  # step after which frame j + 1 is reached
     rows = steps.shape[0]
-    z = np.zeros((rows, SLOTS, 6))
-    z_cov = np.broadcast_to(np.eye(6), (rows, SLOTS, 6, 6)).copy()
-    mask = np.zeros((rows, SLOTS), bool)
-    start = start_pose(fr.groundtruth)
     for j, vm in enumerate(slots):
         if vm.z.shape[0] != rows:
             raise ValueError(f"slot {j}: {vm.z.shape[0]} pairs for {len(fr.times)} frames")
-        if model == "relative":
-            zs, covs = vm.z, vm.z_cov
-        else:
-            filled = fill_constant_velocity(vm.z, vm.ok)
-            grown = np.array(vm.z_cov)
-            last = np.eye(6) * 1e-6
-            for k in range(grown.shape[0]):
-                if vm.ok[k]:
-                    last = grown[k]
-                else:
-                    grown[k] = last
-            za, ca = chain_with_covariance(start, jnp.asarray(filled), jnp.asarray(grown))
-            zs, covs = np.asarray(za), np.asarray(ca)
-        z[:, j], z_cov[:, j], mask[:, j] = zs, covs, vm.ok
-    inputs = _filter_inputs(fr, steps, z, z_cov, mask, clone=model == "relative")
-    initial = _INITIAL_STATE(initial_nominal(fr), np.repeat(sig, 3))
-    gate = np.asarray(chi2_ppf(params.gate_probability, 6.0))
-    m = measurements.RelativePose() if model == "relative" else measurements.AbsolutePose()
-    out = eskf.run_jit(params.imu_noise, inputs, initial, model=m, gate=gate)
-    pos = np.concatenate([np.asarray(initial.nominal.position)[None],
-                          np.asarray(out.states.position)[steps]])  # fmt: skip
-    quat = np.concatenate([np.asarray(initial.nominal.quaternion)[None],
-                           np.asarray(out.states.quaternion)[steps]])  # fmt: skip
-    has = np.asarray(inputs.has_measurement)[steps]
-    acc = np.asarray(out.accepted)[steps]
-    nis = np.asarray(out.nis)[steps]
-    status = np.asarray(out.status)[: local[-1]]
+    if model == "relative":
+        est = _relative(fr, slots, steps, params, modalities)
+        has, acc, nis = (np.asarray(x)[:rows] for x in (est.measured, est.accepted, est.nis))
+        status = np.asarray(est.status)[: local[-1]]
+        pos, quat = np.asarray(est.positions)[: rows + 1], np.asarray(est.quaternions)[: rows + 1]
+        outputs: Any = est
+    else:
+        if modalities is not None:
+            slots = [scale_measurements(vm, params, m) for vm, m in zip(slots, modalities,
+                                                                          strict=True)]
+        out, has = _absolute(fr, slots, steps, params)
+        acc, nis, status = (np.asarray(out.accepted)[steps], np.asarray(out.nis)[steps],
+                            np.asarray(out.status)[: local[-1]])  # fmt: skip
+        x0 = initial_nominal(fr)
+        pos = np.concatenate([np.asarray(x0.position)[None],
+                              np.asarray(out.states.position)[steps]])  # fmt: skip
+        quat = np.concatenate([np.asarray(x0.quaternion)[None],
+                               np.asarray(out.states.quaternion)[steps]])  # fmt: skip
+        outputs = out
+    gate = float(chi2_ppf(params.gate_probability, 6.0))
     used = slice(0, len(slots))
     has, acc, nis = has[:, used], acc[:, used], nis[:, used]
     gated = has & ~acc & (nis > gate)
@@ -173,7 +176,80 @@ def run_filter(
         "skipped": (~has).sum(axis=0).tolist(),
         "imu_steps_skipped": eskf.FilterStatus.counts(status)["imu_skipped"],
     }
-    return FilterResult(Trajectory(fr.times, pos, quat), counts, out)
+    return FilterResult(Trajectory(fr.times, pos, quat), counts, outputs)
+
+
+def _ext(x, count, fill=0.0):
+    x = np.asarray(x)
+    return np.concatenate([x, np.full((count, *x.shape[1:]), fill, x.dtype)])
+
+
+_FUSE = jax.jit(graph.fuse)
+
+
+def _relative(fr: Frames, slots, steps, params: VioParams, modalities) -> "graph.Estimate":
+    """`graph.fuse` on the slots, padded (`run_filter`)."""
+    rows = steps.shape[0]
+    z = np.zeros((rows, SLOTS, 6))
+    z_cov = np.broadcast_to(np.eye(6), (rows, SLOTS, 6, 6)).copy()
+    features = np.zeros((rows, SLOTS, noise.NUM_FEATURES))
+    mask = np.zeros((rows, SLOTS), bool)
+    for j, vm in enumerate(slots):
+        z[:, j], mask[:, j] = vm.z, vm.ok
+        z_cov[:, j] = np.where(vm.ok[:, None, None], vm.z_cov, np.eye(6))
+        if vm.features is not None:
+            features[:, j] = np.where(vm.ok[:, None], vm.features, 0.0)
+        elif modalities is not None and params.vo_noise is not None:
+            raise ValueError(
+                "the learned VO noise model (params.vo_noise) needs the pair features of the "
+                "VO back-end; these measurements have none"
+            )
+    if modalities is None:  # the covariances as given
+        params = params.replace(vo_variance_scale=np.ones(len(MODALITIES)))
+        params = dataclasses.replace(params, vo_noise=None)
+        names = ("visible",) * SLOTS
+    else:
+        names = (*modalities, *(("visible",) * (SLOTS - len(modalities))))
+    inputs_module.check_timestamps(fr.imu_times)
+    dt = np.diff(fr.imu_times)
+    n = dt.shape[0]
+    pad = _padding(n)
+    extra = (-rows) % ROW_BUCKET
+    meas = graph.Measurements(*(jnp.asarray(x) for x in (
+        _ext(z, extra), np.concatenate([z_cov, np.broadcast_to(np.eye(6), (extra, SLOTS, 6, 6))]),
+        _ext(features, extra), _ext(mask, extra, False),
+    )))  # fmt: skip
+    return _FUSE(
+        params, _ext(dt, pad), _ext(fr.gyro[:-1], pad), _ext(fr.accel[:-1], pad),
+        _ext(steps, extra, n + pad), initial_nominal(fr), meas, graph.modality_indices(names),
+    )  # fmt: skip
+
+
+def _absolute(fr: Frames, slots, steps, params: VioParams):
+    """The thesis's absolute-pose option: the chained VO pose as `AbsolutePose`."""
+    rows = steps.shape[0]
+    z = np.zeros((rows, SLOTS, 6))
+    z_cov = np.broadcast_to(np.eye(6), (rows, SLOTS, 6, 6)).copy()
+    mask = np.zeros((rows, SLOTS), bool)
+    start = start_pose(fr.groundtruth)
+    for j, vm in enumerate(slots):
+        filled = fill_constant_velocity(vm.z, vm.ok)
+        grown = np.array(vm.z_cov)
+        last = np.eye(6) * 1e-6
+        for k in range(grown.shape[0]):
+            if vm.ok[k]:
+                last = grown[k]
+            else:
+                grown[k] = last
+        za, ca = chain_with_covariance(start, jnp.asarray(filled), jnp.asarray(grown))
+        z[:, j], z_cov[:, j], mask[:, j] = np.asarray(za), np.asarray(ca), vm.ok
+    inputs = _filter_inputs(fr, steps, z, z_cov, mask, clone=False)
+    sig = np.asarray(params.initial_sigma(), np.float64)
+    initial = _INITIAL_STATE(initial_nominal(fr), np.repeat(sig, 3))
+    gate = np.asarray(chi2_ppf(params.gate_probability, 6.0))
+    out = eskf.run_jit(params.imu_noise, inputs, initial, model=measurements.AbsolutePose(),
+                       gate=gate)  # fmt: skip
+    return out, np.asarray(inputs.has_measurement)[steps]
 
 
 _NOISE_MODEL = jax.jit(lambda model, f, r: jax.vmap(model)(f, r))

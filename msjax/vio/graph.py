@@ -1,31 +1,25 @@
 """One differentiable graph: parameters → motion-only BA → body measurement and its noise → ESKF
 → trajectory and loss (DESIGN.md §12).
 
-`prepare_batch(seq, config)` runs what is not differentiable once: the OpenCV front-end
-(correspondences), RANSAC (its pose and inlier set, then held fixed) and the decision of which
-frame pairs measure (front-end, VO and gyro checks, as `msjax run` decides them), and stores
-them with the IMU samples, the image statistics of the noise model and the ground truth as
-static-shape arrays, a `VioBatch`. `estimate(params, batch)` is pure and jit-able: per frame
-pair and modality, motion-only BA from the RANSAC pose (`stereo_vo.refine_motion`; optimistix
-Levenberg-Marquardt, gradients by `ImplicitAdjoint`) → the camera motion and its BA covariance
-→ the body's `RelativePose` measurement (`body_motion.body_measurement`) and the pair's features
-(`noise.pair_features`) → the measurement-noise model (`noise_covariance`: the learned
-`params.vo_noise`, if any, then the modality's variance scale) → the filter's inputs
-(`filters.inputs.scatter`) → the ESKF (`eskf.run`) → poses at the frame times. The BA half,
-`measure(batch)`, does not depend on the parameters: `estimate(params, batch, measurements)`
-takes it precomputed (what `msjax.vio.tune.fit` does). `loss(params, batch, kind)` reduces an
-`Estimate` to a scalar: "ate" (RMS position error after the SE(3) alignment
-`geometry.alignment.umeyama`, differentiable), "log_ate", "rpe" (RMS error of the
-frame-to-frame translations), "nll" (the innovation negative log-likelihood, no ground truth
-needed) or a weighted sum `{"ate": 1.0, "nll": 0.01}`; `gate_fraction` is the share of VO
-measurements inside a chi-square gate.
+`prepare_batch(seq, config)` runs what is not differentiable once: the OpenCV front-end, RANSAC
+(its pose and inlier set, then held fixed) and the decision of which frame pairs measure (as
+`msjax run` decides them), and stores them with the IMU samples, the image statistics and the
+ground truth as static-shape arrays, a `VioBatch`. `estimate(params, batch)` is pure and
+jit-able: `measure` (per pair and modality, motion-only BA from the RANSAC pose,
+`stereo_vo.refine_motion`, gradients by `ImplicitAdjoint`; the body `RelativePose` measurement
+and the pair's features), then `fuse` (the noise model `noise_covariance`: `params.vo_noise`
+and the modality's variance scale; `filters.inputs.scatter`; `eskf.run`; the poses at the frame
+times; optionally the RTS smoother). `measure` does not depend on the parameters, so a fit
+computes it once (`estimate(params, batch, measurements)`); `msjax run`'s EKF is `fuse` on the
+batched back-end's measurements. `loss(params, batch, kind)`: "ate" (RMS position error after
+the SE(3) alignment `geometry.alignment.umeyama`), "log_ate", "rpe" (frame-to-frame
+translations), "nll" (innovation likelihood, no ground truth), "vo_nll" or a weighted sum
+`{"ate": 1.0, "nll": 0.01}`; `gate_fraction` is the share of VO rows inside a chi-square gate.
 
-Everything the parameters reach is differentiable: the IMU noise, the initial standard
-deviations, the VO variance scale per modality, the noise network's weights and the gate's
-probability (the gate decision itself is a step), and the pixel and point observations through
-BA. At the default parameters `estimate` gives `msjax run`'s EKF trajectory, and with a noise
-network `run_sequence(params=...)`'s (tested). Batches of equal shapes stack (`stack`) for
-`jax.vmap(estimate, in_axes=(None, 0))`.
+Differentiable: the IMU noise, the initial standard deviations, the VO scales, the noise
+network's weights, the gate's probability (the decision itself is a step), and the pixel and
+point observations through BA. Batches of equal shapes `stack` for `jax.vmap(estimate,
+in_axes=(None, 0))`.
 """
 
 from collections.abc import Mapping
@@ -38,7 +32,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from msjax.data.sequence import Sequence
-from msjax.filters import error_state, eskf
+from msjax.filters import error_state, eskf, smoother
 from msjax.filters import inputs as inputs_module
 from msjax.filters.error_state import initial_state
 from msjax.filters.gate import chi2_ppf
@@ -51,7 +45,7 @@ from msjax.geometry.ransac import pnp_ransac
 from msjax.vio import configs, noise
 from msjax.vio.body_motion import body_measurement
 from msjax.vio.frames import initial_nominal, prepare
-from msjax.vio.params import VioParams
+from msjax.vio.params import MODALITIES, VioParams
 from msjax.vio.stereo_vo import refine_motion
 from msjax.vio.vo_runner import (
     MIN_INLIERS,
@@ -64,8 +58,7 @@ from msjax.vio.vo_runner import (
 
 LOSSES = ("ate", "log_ate", "rpe", "nll", "vo_nll")
 
-UNMEASURED_VARIANCE = 1e6
-"""Covariance (m², rad²) of a pair that does not measure (never used: its row is masked)."""
+UNMEASURED_VARIANCE = 1e6  # m², rad²: the covariance of a pair that does not measure (masked)
 
 
 class PairArrays(eqx.Module):
@@ -194,8 +187,7 @@ class Measurements(eqx.Module):
 
 def _slot_bundle(slot: PairArrays) -> tuple[Array, Array, Array]:
     # BA per pair: a sequential `lax.map`, faster than `vmap` on CPU for while loops.
-    num_pairs = slot.measured.shape[0]
-    z, r, f = jax.lax.map(lambda j: _pair_measurement(slot, j), jnp.arange(num_pairs))
+    z, r, f = jax.lax.map(lambda j: _pair_measurement(slot, j), jnp.arange(slot.measured.size))
     ok = slot.measured
     # Unmeasured pairs: their BA ran on whatever the pair had (maybe nothing); `where` keeps
     # their values and gradients out (their features are made finite first, so a network's
@@ -215,52 +207,92 @@ def measure(batch: VioBatch) -> Measurements:
     return Measurements(jnp.stack(zs, 1), jnp.stack(rs, 1), jnp.stack(fs, 1), measured)
 
 
+def modality_indices(modalities: tuple[str, ...]) -> Int[Array, " s"]:
+    """The index in `params.MODALITIES` of each slot's modality (what `fuse` takes)."""
+    if unknown := [m for m in modalities if m not in MODALITIES]:
+        raise ValueError(f"modalities must be among {MODALITIES}, got {unknown}")
+    return jnp.asarray([MODALITIES.index(m) for m in modalities], jnp.int32)
+
+
 def noise_covariance(
-    params: VioParams, measurements: Measurements, modalities: tuple[str, ...]
+    params: VioParams,
+    measurements: Measurements,
+    modalities: tuple[str, ...] | Int[Array, " s"],
 ) -> Float[Array, "p s 6 6"]:
     """The covariances the filter takes: each measured row's BA covariance corrected by
     `params.vo_noise` (when set) and times its slot modality's `params.vo_variance_scale`
     factor (1 by default: the BA Hessian, the thesis's choice); `UNMEASURED_VARIANCE · I`
-    elsewhere."""
+    elsewhere. `modalities`: per slot, a name or (traced, so that configurations share one
+    compilation) its `modality_indices`."""
     r = measurements.covariance
     if params.vo_noise is not None:
         flat = jax.vmap(params.vo_noise)(measurements.features.reshape(-1, noise.NUM_FEATURES),
                                          r.reshape(-1, 6, 6))  # fmt: skip
         r = flat.reshape(r.shape)
-    scale = jnp.stack([params.vo_scale(m) for m in modalities])
+    if isinstance(modalities, tuple):
+        modalities = modality_indices(modalities)
+    scale = jnp.exp(params.log_vo_variance_scale[modalities])
     eye = jnp.eye(6, dtype=r.dtype)
     ok = measurements.measured[..., None, None]
     return jnp.where(ok, r * scale[None, :, None, None], UNMEASURED_VARIANCE * eye)
 
 
-def estimate(
-    params: VioParams, batch: VioBatch, measurements: Measurements | None = None
+def fuse(
+    params: VioParams,
+    dt: Float[Array, " n"],
+    gyro: Float[Array, "n 3"],
+    accel: Float[Array, "n 3"],
+    steps: Int[Array, " p"],
+    nominal0: NominalState,
+    measurements: Measurements,
+    modalities: tuple[str, ...] | Int[Array, " s"],
+    *,
+    smooth: bool = False,
 ) -> Estimate:
-    """The ESKF trajectory of `batch` under `params` (module note). Pure, jit- and vmap-able.
-
-    `measurements` (from `measure(batch)`) skips the BA half, which does not depend on
-    `params`: the same result, for fitting parameters other than the observations."""
-    meas = measure(batch) if measurements is None else measurements
-    z, features, measured = meas.z, meas.features, meas.measured
-    z_cov = noise_covariance(params, meas, tuple(s.modality for s in batch.slots))
-    inputs = inputs_module.scatter(
-        batch.dt, batch.gyro, batch.accel, batch.steps, z, z_cov, measured, True
-    )
+    """The filter half of `estimate` (`msjax run`'s EKF, `fusion.run_filter`): the noise model,
+    the inputs (a clone at every frame) and the ESKF from `nominal0`; the poses at the frames
+    (`steps`: the IMU step reaching frame j + 1; rows past the last IMU step are dropped, so
+    rows and steps may be padded). `smooth` as in `estimate`."""
+    z, features, measured = measurements.z, measurements.features, measurements.measured
+    z_cov = noise_covariance(params, measurements, modalities)
+    inputs = inputs_module.scatter(dt, gyro, accel, steps, z, z_cov, measured, True)
     sigma = params.initial_sigma()
-    initial = initial_state(batch.nominal0, jnp.repeat(sigma, 3))
+    initial = initial_state(nominal0, jnp.repeat(sigma, 3))
     gate = chi2_ppf(params.gate_probability, 6.0)
-    out = eskf.run(params.imu_noise, inputs, initial, model=RelativePose(),
-                   gate=gate)  # fmt: skip
-    steps = batch.steps
-    pos = jnp.concatenate([initial.nominal.position[None], out.states.position[steps]])
-    quat = jnp.concatenate([initial.nominal.quaternion[None], out.states.quaternion[steps]])
-    pose = np.r_[error_state.P, error_state.TH]
-    cov0 = initial.covariance[pose][:, pose]
-    pose_cov = jnp.concatenate([cov0[None], out.pose_covariance[steps]])
+    out = eskf.run(params.imu_noise, inputs, initial, model=RelativePose(), gate=gate,
+                   smoother=smooth)  # fmt: skip
+    if smooth:
+        sm = smoother.smooth(out, steps, initial, inputs.clone_after)
+        pos, quat, pose_cov = sm.states.position, sm.states.quaternion, sm.pose_covariance
+    else:
+        pos = jnp.concatenate([initial.nominal.position[None], out.states.position[steps]])
+        quat = jnp.concatenate([initial.nominal.quaternion[None], out.states.quaternion[steps]])
+        pose = np.r_[error_state.P, error_state.TH]
+        cov0 = initial.covariance[pose][:, pose]
+        pose_cov = jnp.concatenate([cov0[None], out.pose_covariance[steps]])
     return Estimate(
         pos, quat, pose_cov, z, z_cov, features, out.nis[steps], out.log_det[steps],
         out.accepted[steps], measured, out.status,
     )  # fmt: skip
+
+
+def estimate(
+    params: VioParams,
+    batch: VioBatch,
+    measurements: Measurements | None = None,
+    *,
+    smooth: bool = False,
+) -> Estimate:
+    """The ESKF trajectory of `batch` under `params` (module note). Pure, jit- and vmap-able.
+
+    `measurements` (from `measure(batch)`) skips the BA half, which does not depend on
+    `params`: the same result, for fitting parameters other than the observations.
+    `smooth` (static): the poses and pose covariances of the fixed-interval RTS smoother over
+    the error state and the clone (`msjax.filters.smoother`; the last frame's is the filter's);
+    the other fields are the filter's."""
+    meas = measure(batch) if measurements is None else measurements
+    return fuse(params, batch.dt, batch.gyro, batch.accel, batch.steps, batch.nominal0, meas,
+                tuple(s.modality for s in batch.slots), smooth=smooth)  # fmt: skip
 
 
 def _ate(est: Estimate, batch: VioBatch) -> Array:
@@ -370,9 +402,12 @@ def loss(
     params: VioParams,
     batch: VioBatch,
     kind: str | Mapping[str, float] | tuple[tuple[str, float], ...] = "ate",
+    *,
+    smooth: bool = False,
 ) -> Float[Array, ""]:
-    """`estimate_loss(estimate(params, batch), batch, kind)`: the scalar to differentiate."""
-    return estimate_loss(estimate(params, batch), batch, kind)
+    """`estimate_loss(estimate(params, batch, smooth=smooth), batch, kind)`: the scalar to
+    differentiate (with `smooth`, of the smoothed trajectory)."""
+    return estimate_loss(estimate(params, batch, smooth=smooth), batch, kind)
 
 
 def stack(batches: list[VioBatch]) -> VioBatch:

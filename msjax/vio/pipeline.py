@@ -303,7 +303,10 @@ def run_sequence(
             )
             t2 = time.perf_counter()
             if fr is not None:
-                filt = run_filter(fr, slots, model=model, params=params)
+                # The EKF takes the back-end's measurements and applies the noise model itself
+                # (`graph.fuse`, the filter half of `graph.estimate`).
+                filt = run_filter(fr, [base(m) for m in names], model=model, params=params,
+                                  modalities=names)  # fmt: skip
                 trajectories[config].update(vo=vo_traj, ekf=filt.trajectory)
                 ekf_entry = {**evaluate(fr.groundtruth, filt.trajectory), "counts": filt.counts}
             else:

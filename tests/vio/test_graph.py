@@ -169,6 +169,45 @@ def test_gradient_of_the_loss_is_its_central_difference(seq, visible, kind):
         np.testing.assert_allclose(along, fd, rtol=1e-4, err_msg=name)
 
 
+_SMOOTHED_ATE = jax.jit(lambda p, b: graph.loss(p, b, "ate", smooth=True))
+_SMOOTHED_ATE_GRAD = jax.jit(jax.grad(lambda p, b: graph.loss(p, b, "ate", smooth=True)))
+
+
+@pytest.mark.slow
+def test_the_smoothed_estimate_ends_at_the_filter_and_is_better_before(seq, visible):
+    """`estimate(..., smooth=True)`: the RTS smoother over the error state and the clone (its
+    exactness is tested on a linear model in tests/filters/test_smoother.py). Its last pose
+    and covariance are the filter's, every pose covariance is at most the filter's, its
+    frame-to-frame error (RPE) is below the filter's, and the gradient of its ATE w.r.t. the
+    IMU noise is the central difference. (Its ATE here, 1.5 s: 2.8 mm against the filter's
+    2.3; the filter's first pose is the ground truth, which the smoother moves. Over the
+    4-second grid it is below the filter's in nearly every sequence, README.)"""
+    params = vp.for_sequence(seq)
+    est = _ESTIMATE(params, visible)
+    smoothed = jax.jit(lambda p, b: graph.estimate(p, b, smooth=True))(params, visible)
+    np.testing.assert_allclose(smoothed.positions[-1], est.positions[-1], atol=1e-12)
+    np.testing.assert_allclose(smoothed.pose_covariance[-1], est.pose_covariance[-1],
+                               atol=1e-15)  # fmt: skip
+    np.testing.assert_array_equal(smoothed.nis, est.nis)
+    assert float(jnp.max(jnp.abs(smoothed.positions - est.positions))) > 1e-6
+    gap = np.linalg.eigvalsh(np.asarray(est.pose_covariance - smoothed.pose_covariance))
+    assert gap.min() > -1e-12 * float(jnp.max(est.pose_covariance))
+    rpe_f = float(graph.estimate_loss(est, visible, "rpe"))
+    rpe_s = float(graph.estimate_loss(smoothed, visible, "rpe"))
+    assert rpe_s < rpe_f, (rpe_s, rpe_f)
+    ate_s = float(graph.estimate_loss(smoothed, visible, "ate"))
+    np.testing.assert_allclose(float(_SMOOTHED_ATE(params, visible)), ate_s, rtol=1e-12)
+    rng = np.random.default_rng(1)
+    zero = jax.tree.map(jnp.zeros_like, params)
+    direction = eqx.tree_at(lambda p: p.imu_noise, zero,
+                            eskf.NoiseParams(*jnp.asarray(rng.normal(size=4))))  # fmt: skip
+    along, fd = _directional_check(lambda p: _SMOOTHED_ATE(p, visible),
+                                   lambda p: _SMOOTHED_ATE_GRAD(p, visible), params,
+                                   direction, 1e-4)  # fmt: skip
+    assert abs(along) > 0
+    np.testing.assert_allclose(along, fd, rtol=1e-4)
+
+
 @pytest.mark.slow
 def test_gradient_wrt_the_pixels_and_the_noise_network_is_the_central_difference(seq, visible):
     """d ate / d pixels through BA (`ImplicitAdjoint`) and the filter, and d ate / d weights of a
