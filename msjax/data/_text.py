@@ -14,11 +14,12 @@ Public names: `DataFormatError` (re-exported by `msjax.data`); helpers for the l
 """
 
 import gzip
+import io
 import math
 import os
 import zlib
 from collections.abc import Iterator, Sequence
-from typing import IO, NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 
@@ -37,13 +38,17 @@ def error(path: PathLike, line: int | None, message: str) -> DataFormatError:
     return DataFormatError(f"{_where(path, line)}: {message}")
 
 
-def open_text(path: PathLike) -> IO[str]:
-    """Open a text file for reading, decompressing it when its name ends in `.gz`."""
+def open_text(path: PathLike) -> io.TextIOWrapper:
+    """Open a text file for reading, decompressing it when its name ends in `.gz`.
+
+    (Annotated with the concrete class both branches return: beartype's runtime check of
+    `typing.IO[str]` against a `TextIOWrapper` went through a protocol and once refused one.)
+    """
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no such file: {path}")
     if path.endswith(".gz"):
-        return gzip.open(path, "rt", encoding="utf-8", newline="")
+        return cast(io.TextIOWrapper, gzip.open(path, "rt", encoding="utf-8", newline=""))
     return open(path, encoding="utf-8", newline="")
 
 
