@@ -7,7 +7,9 @@ then
 - `estimate` (BA per pair + noise model + ESKF), jitted: first call (compile + run) and warm;
 - `jax.grad(loss)` w.r.t. `VioParams` ("ate"), jitted: the same;
 - the same two without BA (`estimate(params, batch, measurements)`: what `msjax tune` runs per
-  step), and the BA half alone (`measure`).
+  step), and the BA half alone (`measure`);
+- the same two with the RTS smoother (`estimate(..., smooth=True)`, the BA half given), and
+  the smoother's ATE against the filter's.
 
 Prints the times and the gradient / forward ratios (issue 16: gradient <= 4x the forward time)
 and writes `benchmarks/results/graph.json` with the machine description.
@@ -59,6 +61,14 @@ def main() -> None:
 
     res["filter_only"] = _first_and_warm(jax.jit(fixed), params, batch, meas)
     res["filter_only_grad"] = _first_and_warm(jax.jit(jax.grad(fixed)), params, batch, meas)
+
+    def smoothed(p, b, m):
+        return graph.estimate_loss(graph.estimate(p, b, m, smooth=True), b, "ate")
+
+    res["smoothed"] = _first_and_warm(jax.jit(smoothed), params, batch, meas)
+    res["smoothed_grad"] = _first_and_warm(jax.jit(jax.grad(smoothed)), params, batch, meas)
+    res["ate_filter_m"] = float(fixed(params, batch, meas))
+    res["ate_smoothed_m"] = float(smoothed(params, batch, meas))
     res["ratio_grad_forward"] = res["grad"]["warm_s"] / res["estimate"]["warm_s"]
     res["ratio_filter_grad_forward"] = (
         res["filter_only_grad"]["warm_s"] / res["filter_only"]["warm_s"]
@@ -66,10 +76,13 @@ def main() -> None:
     print(f"traj1-none-empty {args.duration:g} s, visible: {res['pairs']} pairs, "
           f"{res['imu_steps']} IMU steps; prepare_batch {prepare_s:.1f} s")  # fmt: skip
     print(f"{'':<24}{'compile (s)':>12}{'warm (s)':>10}")
-    for k in ("estimate", "grad", "measure", "filter_only", "filter_only_grad"):
+    for k in ("estimate", "grad", "measure", "filter_only", "filter_only_grad", "smoothed",
+              "smoothed_grad"):
         print(f"{k:<24}{res[k]['compile_s']:>12.1f}{res[k]['warm_s']:>10.3f}")
     print(f"gradient / forward: {res['ratio_grad_forward']:.2f} (whole graph), "
           f"{res['ratio_filter_grad_forward']:.2f} (filter and noise model only)")
+    print(f"ATE: filter {1e3 * res['ate_filter_m']:.2f} mm, smoother "
+          f"{1e3 * res['ate_smoothed_m']:.2f} mm")
     path = write_results("graph", {"machine": machine(), **res})
     print(f"wrote {path}")
 

@@ -1,9 +1,10 @@
 """INS and ESKF over the frames of a run (the "ins" and "ekf" rows of `msjax.vio.pipeline`).
 
-`integrate_ins` integrates the IMU from the ground-truth state of frame 0; `run_filter` builds the
-filter's inputs with the one builder, `msjax.filters.inputs.scatter` (IMU steps and frame-pair
-measurement rows padded to buckets, so runs of similar length share one compilation), and runs
-`eskf.run_jit` with the parameters of `msjax.vio.params.VioParams`.
+`integrate_ins` integrates the IMU from the ground-truth state of frame 0. `run_filter` pads
+the IMU steps and frame-pair measurement rows to buckets (so runs of similar length share one
+compilation) and runs, for the relative model, `msjax.vio.graph.fuse` (the filter half of
+`graph.estimate`: the noise model of `VioParams`, `filters.inputs.scatter`, `eskf.run`), and for
+the absolute model `eskf.run_jit` on the chained VO poses.
 """
 
 import dataclasses
