@@ -21,6 +21,16 @@ Methods (`method=`):
 
 Biases and gravity are constant during propagation (DESIGN.md §16 corrects thesis eq. 34-36).
 
+Parallel in time (`scan="associative"`, the default): with biases and gravity held, every
+method's step from a state `(p, v, R)` is that state composed with the step from the identity
+without gravity, an `Increment` `(ΔR, Δv, Δp, Δt)` of the samples alone (the algebra of
+preintegration; gravity and the initial velocity enter in closed form; `filters.increments`).
+Increments compose associatively, so the trajectory is a prefix product (`filters.prefix`, a
+blocked two-level scan: the same numbers as `lax.associative_scan`, faster on a CPU), each
+step vectorised over samples. `scan="sequential"`
+is the reference `lax.scan` of `step`; the two agree to rounding (tests: 1e-9 relative over
+1e5 samples).
+
 Options and bad input (DESIGN.md §15):
 - `smooth=True` is the thesis's "derivative smoothing with a window size of three": each
   measurement is replaced by the centred 3-sample moving average (2 samples at the ends) before
@@ -33,21 +43,26 @@ Options and bad input (DESIGN.md §15):
   timestamps is the loaders' job. If a stencil's sample times are (nearly) coincident, that
   step uses sample k at all its stages instead of the interpolant.
 - A step whose result is not finite (overflow) is rejected: the state stays, and it is counted.
-  So the returned states are finite whenever `state0` is.
+  So the returned states are finite whenever `state0` is. In the associative form a step is
+  rejected when its increment is not finite, and a composed state that is not finite is
+  replaced by the last finite one (both counted).
 """
 
 import functools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from msjax.filters import increments
 from msjax.filters.state import NominalState
 from msjax.geometry import quaternion
-from msjax.geometry.arrays import as_float
+from msjax.geometry.arrays import as_float, small_angle_threshold
 
 METHODS = ("euler", "midpoint", "rk4")
+SCANS = ("associative", "sequential")
 
 # A stencil whose nodes are closer than this fraction of its span is treated as degenerate.
 _COINCIDENT = 1e-3
@@ -166,9 +181,14 @@ class _Kinematic(NamedTuple):
 
 
 def _derivative(y: _Kinematic, gyro: Array, accel: Array, state0: NominalState) -> _Kinematic:
-    """`(ṗ, v̇, q̇) = (v, R(q)(a_m - a_b) + g, ½ q ⊗ [0, w_m - w_b])`."""
+    """`(ṗ, v̇, q̇) = (v, R(q/|q|)(a_m - a_b) + g, ½ q ⊗ [0, w_m - w_b])`.
+
+    A Runge-Kutta stage's quaternion is off the unit sphere by O(dt²); rotating by its unit
+    direction keeps the step equivariant, `R(q ⊗ m) = R(q) R(m)`, so a step from any state is
+    that state composed with the step from the identity (what `increments` uses).
+    """
     omega = gyro - state0.gyro_bias
-    v_dot = quaternion.rotate(y.q, accel - state0.accel_bias) + state0.gravity
+    v_dot = quaternion.rotate(quaternion.normalize(y.q), accel - state0.accel_bias) + state0.gravity
     pure = jnp.concatenate([jnp.zeros_like(omega[:1]), omega])
     return _Kinematic(y.v, v_dot, 0.5 * quaternion.multiply(y.q, pure))
 
@@ -239,6 +259,46 @@ def step(
     return x._replace(position=y.p, velocity=y.v, quaternion=y.q)
 
 
+def _step_increments(meas: Array, dt: Array, method: str, x0: NominalState) -> tuple:
+    """Per-step increments as component arrays `(q 4, v 3, p 3, dt)`, each (n,), and finite.
+
+    Euler is written out on the components (structure of arrays: XLA:CPU vectorises over the
+    samples); midpoint and RK4 map `step` from the identity state without gravity.
+    """
+    if method == "euler":
+        h = dt
+        w = [(meas[0, :, i] - x0.gyro_bias[i]) * h for i in range(3)]
+        a = [meas[0, :, 3 + i] - x0.accel_bias[i] for i in range(3)]
+        t2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+        small = t2 < small_angle_threshold(t2.dtype)
+        theta = jnp.sqrt(jnp.where(small, 1.0, t2))
+        sine = jnp.sin(0.5 * theta) / theta
+        sinc_half = jnp.where(small, 0.5 - t2 / 48.0 + t2 * t2 / 3840.0, sine)
+        cos_half = jnp.where(small, 1.0 - t2 / 8.0 + t2 * t2 / 384.0, jnp.cos(0.5 * theta))
+        q = (cos_half, sinc_half * w[0], sinc_half * w[1], sinc_half * w[2])
+        # Finite iff this is (|q| = 1; |a h| and |a h²| are below its square root); checked
+        # on the inputs, as a check of the 10 outputs makes XLA:CPU recompute them.
+        size = t2 + (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]) * h * h * (1.0 + h * h)
+        inc = (q, tuple(x * h for x in a), tuple(0.5 * x * h * h for x in a), h)
+        return inc, jnp.isfinite(size)
+    origin = x0._replace(gravity=jnp.zeros_like(x0.gravity))
+    zero = jnp.zeros_like(x0.position)
+    unit = jnp.zeros_like(x0.quaternion).at[0].set(1.0)
+
+    def one(h: Array, m: Array) -> _Kinematic:
+        return _STEPS[method](_Kinematic(zero, zero, unit), h, m, origin)
+
+    y = jax.vmap(one)(dt, jnp.swapaxes(meas, 0, 1))
+    finite = jnp.all(jnp.isfinite(jnp.concatenate([y.q, y.v, y.p], axis=-1)), axis=-1)
+    return (tuple(y.q.T), tuple(y.v.T), tuple(y.p.T), dt), finite
+
+
+def _associative(x0: NominalState, meas: Array, dt: Array, ok: Array, method: str):
+    raw, finite = _step_increments(meas, dt, method, x0)
+    ys, skipped = increments.states(x0, raw, finite, ok)
+    return _Kinematic(ys.p, ys.v, ys.q), skipped
+
+
 def _checked_inputs(
     state0: NominalState, gyro: ArrayLike, accel: ArrayLike, dt: ArrayLike
 ) -> tuple[NominalState, Array, Array, Array]:
@@ -270,6 +330,7 @@ def integrate_with_info(
     *,
     method: str = "euler",
     smooth: bool = False,
+    scan: str = "associative",
 ) -> tuple[NominalState, InsInfo]:
     """Strapdown INS over n IMU samples, with counts of skipped input (module docstring).
 
@@ -280,15 +341,20 @@ def integrate_with_info(
         dt: (n,) or scalar step lengths `dt_k = t_{k+1} - t_k` (s).
         method: `"euler"` (DESIGN.md §4, Solà 2017 §5.4), `"midpoint"` or `"rk4"` (static).
         smooth: apply the thesis's 3-sample moving average to the measurements (static).
+        scan: `"associative"` (a prefix product of the step increments, `filters.prefix`:
+            about 2 sqrt(n) sequential steps) or `"sequential"` (one `lax.scan` of `step`, the
+            reference); the same numbers to rounding (static).
 
     Returns:
         `NominalState` with a leading axis of n + 1 (`states[0] == state0`, `states[k]` at
         `t_k`; biases and gravity repeated), and `InsInfo`.
 
-    One `lax.scan`; jit-able, `vmap`-able over trajectories, differentiable in the inputs.
+    Jit-able, `vmap`-able over trajectories, differentiable in the inputs.
     """
     if method not in _STEPS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if scan not in SCANS:
+        raise ValueError(f"scan must be one of {SCANS}, got {scan!r}")
     x0, gyro, accel, dt = _checked_inputs(state0, gyro, accel, dt)
     n = gyro.shape[0]
     samples, invalid, any_valid = _fill_invalid(jnp.concatenate([gyro, accel], axis=-1))
@@ -303,6 +369,9 @@ def integrate_with_info(
     else:
         meas, well_posed = interpolate(samples, safe_dt, FRACTIONS[method])
         meas = jnp.where(well_posed[None, :, None], meas, samples[None])
+    if scan == "associative" and n > 0:
+        ys, skipped = _associative(x0, meas, safe_dt, dt_ok, method)
+        return _states_and_info(x0, ys, invalid, skipped)
     advance = functools.partial(_STEPS[method], state0=x0)
 
     def body(y: _Kinematic, inputs):
@@ -315,6 +384,13 @@ def integrate_with_info(
 
     y0 = _Kinematic(x0.position, x0.velocity, x0.quaternion)
     _, (ys, skipped) = lax.scan(body, y0, (safe_dt, dt_ok, jnp.swapaxes(meas, 0, 1)), length=n)
+    return _states_and_info(x0, ys, invalid, skipped)
+
+
+def _states_and_info(
+    x0: NominalState, ys: _Kinematic, invalid: Array, skipped: Array
+) -> tuple[NominalState, InsInfo]:
+    n = skipped.shape[0]
 
     def with_first(first: Array, rest: Array) -> Array:
         return jnp.concatenate([first[None], rest], axis=0)
@@ -345,10 +421,13 @@ def integrate(
     *,
     method: str = "euler",
     smooth: bool = False,
+    scan: str = "associative",
 ) -> NominalState:
     """Strapdown INS over n IMU samples: the n + 1 states of `integrate_with_info`.
 
     Args and conventions as `integrate_with_info` (`states[0] == state0`, `states[k]` at `t_k`).
     """
-    states, _ = integrate_with_info(state0, gyro, accel, dt, method=method, smooth=smooth)
+    states, _ = integrate_with_info(
+        state0, gyro, accel, dt, method=method, smooth=smooth, scan=scan
+    )
     return states

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from msjax.filters import imu, ins, state
+from msjax.filters import imu, increments, ins, state
 from msjax.geometry import quaternion, so3
 
 DURATION = 30.0  # s
@@ -262,3 +262,56 @@ def test_bad_arguments(unchecked):
         ins.integrate(x0, z, z, jnp.zeros(4))
     with pytest.raises(ValueError, match="vmap"):
         ins.integrate(jax.tree.map(lambda f: f[None], x0), z, z, 0.01)
+
+
+@pytest.fixture(scope="module")
+def long_run():
+    """10^5 samples at 200 Hz (500 s) of rates and specific forces, with biases."""
+    rng = np.random.default_rng(5)
+    n = 100_000
+    t = np.arange(n) * 0.005
+    gyro = np.stack([0.3 * np.sin(0.7 * t), 0.2 * np.cos(0.5 * t), 0.1 + 0.0 * t], 1)
+    accel = np.stack([np.cos(0.3 * t), 0.5 * np.sin(0.4 * t), 9.81 + 0.1 * np.sin(t)], 1)
+    gyro, accel = gyro + 1e-3 * rng.normal(size=(n, 3)), accel + 1e-2 * rng.normal(size=(n, 3))
+    dt = 0.005 * (1.0 + rng.uniform(-0.1, 0.1, n))
+    x0 = state.make_state(rng.normal(size=3), quaternion.normalize(jnp.asarray(rng.normal(size=4))),
+                          velocity=rng.normal(size=3), accel_bias=0.01 * rng.normal(size=3),
+                          gyro_bias=1e-3 * rng.normal(size=3))  # fmt: skip
+    return x0, jnp.asarray(gyro), jnp.asarray(accel), jnp.asarray(dt)
+
+
+@pytest.mark.parametrize("method", ["euler", *(pytest.param(m, marks=pytest.mark.slow)
+                                                 for m in ("midpoint", "rk4"))])  # fmt: skip
+def test_associative_equals_sequential_over_1e5_samples(long_run, method):
+    # Issue 19 item 1: the prefix product of increments gives the sequential scan's numbers to
+    # 1e-9 relative over 10^5 samples (observed ~1e-12: rounding only) for every method.
+    sequential = jax.jit(lambda *a: ins.integrate_with_info(*a, method=method, scan="sequential"))
+    got, info = INTEGRATE[method](*long_run)
+    want, want_info = sequential(*long_run)
+    for name in ("position", "velocity", "quaternion"):
+        g, w = np.asarray(getattr(got, name)), np.asarray(getattr(want, name))
+        assert np.abs(g - w).max() <= 1e-9 * np.abs(w).max(), name
+    assert int(info.num_skipped_steps) == int(want_info.num_skipped_steps) == 0
+
+
+def test_increments_compose_and_apply(rng):
+    # compose is associative and `apply` of a composition is applying each in turn: the
+    # algebra the associative form rests on, on random (non-trivial) increments.
+    def random_increment():
+        return increments.Increment(quaternion.normalize(jnp.asarray(rng.normal(size=4))),
+                             jnp.asarray(rng.normal(size=3)), jnp.asarray(rng.normal(size=3)),
+                             jnp.asarray(rng.uniform(0.1, 1.0)))  # fmt: skip
+
+    a, b, c = random_increment(), random_increment(), random_increment()
+    left = increments.compose(increments.compose(a, b), c)
+    right = increments.compose(a, increments.compose(b, c))
+    for x, y in zip(left, right, strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12)
+    x0 = state.make_state(rng.normal(size=3), quaternion.normalize(jnp.asarray(rng.normal(size=4))),
+                          velocity=rng.normal(size=3))  # fmt: skip
+    once = increments.apply(x0, increments.compose(a, b))
+    twice = increments.apply(increments.apply(x0, a), b)
+    for x, y in zip(once, twice, strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="scan"):
+        ins.integrate(x0, jnp.zeros((3, 3)), jnp.zeros((3, 3)), 0.01, scan="parallel")
