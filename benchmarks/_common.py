@@ -40,9 +40,13 @@ def best_time(fn, *, repeats: int, inner: int = 1) -> float:
 
 
 def write_results(name: str, payload: dict) -> pathlib.Path:
-    """Write `payload` as `benchmarks/results/<name>.json` and return the path."""
+    """Write `payload` as `benchmarks/results/<name>.json` and return the path.
+
+    A `--quick` run (`payload["quick"]` true) writes `<name>.quick.json` beside the committed
+    full results instead of over them.
+    """
     RESULTS.mkdir(exist_ok=True)
-    path = RESULTS / f"{name}.json"
+    path = RESULTS / (f"{name}.quick.json" if payload.get("quick") else f"{name}.json")
     path.write_text(json.dumps(payload, indent=2) + "\n")
     return path
 
@@ -72,3 +76,14 @@ def loop_kernels(compiled) -> dict[str, int]:
         ops = re.findall(r"^\s+(?:ROOT\s+)?%\S+\s*=\s*\S+(?:\{[^}]*\})?\s+([\w\-]+)\(", block, re.M)
         counts[name.group(1)] = sum(op not in _BOOKKEEPING for op in ops)
     return counts
+
+
+def peer(module: str, extra: str = "bench"):
+    """`import module`, or None after printing that the peer is skipped and which extra has it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        print(f"{module}: skipped, not installed (pip install -e \".[{extra}]\" brings it)")
+        return None

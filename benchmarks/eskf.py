@@ -20,7 +20,7 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import loop_kernels, machine, write_results  # noqa: E402
+from _common import loop_kernels, machine, peer, write_results  # noqa: E402
 from jax import lax  # noqa: E402
 
 from msjax.filters import eskf, measurements  # noqa: E402
@@ -151,12 +151,19 @@ def main() -> None:
     results["msjax_filter_steps_per_s"] = throughput
     results["msjax_filter_steps_per_s_shared_schedule"] = shared_throughput
     steps = min(n, 400 if args.quick else 2000)
-    results["filterpy_us_per_step"] = 1e6 * _filterpy_steps(one_in, one_init, 6, steps)
-    results["speedup_vs_filterpy"] = results["filterpy_us_per_step"] / results["msjax_us_per_step"]
+    if peer("filterpy") is not None:
+        results["filterpy_us_per_step"] = 1e6 * _filterpy_steps(one_in, one_init, 6, steps)
+        results["speedup_vs_filterpy"] = (
+            results["filterpy_us_per_step"] / results["msjax_us_per_step"]
+        )
+    else:
+        results["filterpy"] = 'skipped: not installed (pip install -e ".[bench]")'
     results["machine"] = machine()
+    results["quick"] = args.quick
     print(f"{'entry':<28}{'value':>14}")
     print(f"{'msjax run, µs/step':<28}{results['msjax_us_per_step']:>14.2f}")
-    print(f"{'filterpy EKF, µs/step':<28}{results['filterpy_us_per_step']:>14.2f}")
+    if "filterpy_us_per_step" in results:
+        print(f"{'filterpy EKF, µs/step':<28}{results['filterpy_us_per_step']:>14.2f}")
     for b, v in throughput.items():
         print(f"{'msjax B=' + b + ', steps/s':<28}{v:>14.3g}")
     for b, v in shared_throughput.items():

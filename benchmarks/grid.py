@@ -157,7 +157,7 @@ def main() -> None:
         print(f"[{i + 1}/{len(names)}] {name}: render {t1 - t0:.0f} s, run {t2 - t1:.0f} s, "
               f"EKF ATE {ekf}", flush=True)  # fmt: skip
         write_results(args.out, {
-            "machine": machine(), "duration_s": duration, "resolution": res,
+            "machine": machine(), "quick": args.quick, "duration_s": duration, "resolution": res,
             "seed": args.seed, "sequences": per_sequence, "checks": checks(per_sequence),
             "table": table(per_sequence), "elapsed_s": time.perf_counter() - start,
         })  # fmt: skip

@@ -108,7 +108,8 @@ def main() -> None:
     print("first-call compile (s): " + ", ".join(f"{k} {v:.1f}" for k, v in compile_s.items())
           + f"; total {compile_total:.1f}")  # fmt: skip
     path = write_results("pipeline", {
-        "machine": machine(), "sequence": args.sequence, "resolution": [640, 480],
+        "machine": machine(), "quick": args.quick, "sequence": args.sequence,
+        "resolution": [640, 480],
         "frame_pairs": pairs, "per_config": per_config, "compile_s": compile_s,
         "compile_total_s": compile_total,
         "targets": {"fps_per_config": 20.0, "compile_s": 15.0},

@@ -171,7 +171,8 @@ def main() -> None:
     print("preset front-end, seconds per pair:",
           {k: round(v, 4) for k, v in stages["seconds_per_pair"].items()})  # fmt: skip
     print("track length: 1 pair (frame-to-frame VO: corners are detected again at every frame)")
-    path = write_results("real_vo", {"machine": machine(), "data": str(args.data), "rows": rows,
+    path = write_results("real_vo", {"machine": machine(), "quick": args.quick,
+                                     "data": str(args.data), "rows": rows,
                                      "stages": stages})  # fmt: skip
     print(f"wrote {path}")
 

@@ -73,7 +73,7 @@ def main() -> None:
                              "seconds": secs}  # fmt: skip
         print(f"{name:6s} fitted/true = {np.round(ratio, 3)}, held-out NLL {nll:.4f} "
               f"({secs:.0f} s with compile)", flush=True)  # fmt: skip
-    out.update(nll_true=nll_true, nll_start=nll_start, machine=machine())
+    out.update(nll_true=nll_true, nll_start=nll_start, machine=machine(), quick=args.quick)
     print(f"wrote {write_results('tuning', out)}")
 
 
