@@ -202,7 +202,7 @@ def main():
     seq_base = single["sequential"] / n
     print(f"Profile: the sequential Euler step is {kernels} XLA:CPU kernels per scan iteration, "
           f"{(seq_base - floor) * 1e9 / kernels:.0f} ns each above the empty-scan floor of "
-          f"{floor * 1e9:.0f} ns; the associative form runs about 2 sqrt(n) steps instead.")
+          f"{floor * 1e9:.0f} ns; the associative form runs about 64 log_64(n) steps instead.")
     scaling, length_scaling = {}, {}
     for scan in ins.SCANS:
         fn = jax.vmap(integrator(scan))

@@ -26,8 +26,8 @@ method's step from a state `(p, v, R)` is that state composed with the step from
 without gravity, an `Increment` `(ΔR, Δv, Δp, Δt)` of the samples alone (the algebra of
 preintegration; gravity and the initial velocity enter in closed form; `filters.increments`).
 Increments compose associatively, so the trajectory is a prefix product (`filters.prefix`, a
-blocked two-level scan: the same numbers as `lax.associative_scan`, faster on a CPU), each
-step vectorised over samples. `scan="sequential"`
+blocked scan: the same numbers as `lax.associative_scan`, faster on a CPU), each step
+vectorised over samples. `scan="sequential"`
 is the reference `lax.scan` of `step`; the two agree to rounding (tests: 1e-9 relative over
 1e5 samples).
 
@@ -342,7 +342,7 @@ def integrate_with_info(
         method: `"euler"` (DESIGN.md §4, Solà 2017 §5.4), `"midpoint"` or `"rk4"` (static).
         smooth: apply the thesis's 3-sample moving average to the measurements (static).
         scan: `"associative"` (a prefix product of the step increments, `filters.prefix`:
-            about 2 sqrt(n) sequential steps) or `"sequential"` (one `lax.scan` of `step`, the
+            about 64 log_64(n) sequential steps) or `"sequential"` (one `lax.scan` of `step`, the
             reference); the same numbers to rounding (static).
 
     Returns:

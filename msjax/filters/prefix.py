@@ -4,20 +4,22 @@
 associative `combine` over a pytree of 1-D arrays (one array per component, structure of
 arrays). It equals `lax.associative_scan(combine, elems)` to rounding and is faster on a CPU:
 `lax.associative_scan` runs about 2 log2(n) levels of strided slices and interleaves, each a
-handful of small kernels per leaf, while here the work is blocked (a two-level scan):
+handful of small kernels per leaf, while here the work is blocked:
 
-1. the n elements (padded with `identity` to C x L) are cut into C blocks of L; one `lax.scan`
-   of L steps forms every block's local prefix, each step one fused elementwise kernel over
-   the C blocks;
-2. one `lax.scan` of C steps forms the exclusive prefix of the block totals;
+1. the n elements (padded with `identity` to C x L) are cut into C blocks of L (`BLOCK`); one
+   `lax.scan` of L steps forms every block's local prefix, each step one fused elementwise
+   kernel over the C blocks;
+2. the exclusive prefix of the C block totals, by this scan again (recursively);
 3. one elementwise `combine` applies each block's offset to its local prefix.
 
-That is 2n combines (as the work-optimal parallel prefix) in about L + C sequential steps,
-L ~ C ~ sqrt(n). Under `vmap` the batch widens every step's kernel instead of adding steps.
+That is about 2n combines (as the work-optimal parallel prefix) in L log_L(n) sequential steps
+(L = 64: 192 for n = 10^5, where a sequential scan takes 10^5). Under `vmap` the batch widens
+every step's kernel instead of adding steps. A measurement on this project's 2-core CPU
+(`python benchmarks/ins.py`, 10^5 strapdown increments): L = 64 took half the time of
+L = 447 (two levels), and the latter half that of `lax.associative_scan`.
 Pure, jit-able, differentiable, static shapes.
 """
 
-import math
 from collections.abc import Callable
 from typing import Any
 
@@ -29,9 +31,8 @@ from jaxtyping import ArrayLike
 Combine = Callable[[Any, Any], Any]
 
 
-def _block_length(n: int) -> int:
-    """The block length L: about sqrt(2 n) (the block-offset scan's steps cost more per step)."""
-    return max(1, min(n, math.ceil(math.sqrt(2.0 * n))))
+BLOCK = 64
+"""The default block length (module note)."""
 
 
 def scan(combine: Combine, elems: Any, identity: Any, *, block: int | None = None) -> Any:
@@ -42,7 +43,7 @@ def scan(combine: Combine, elems: Any, identity: Any, *, block: int | None = Non
             shared shape (it is called on 1-D and 2-D leaves alike).
         elems: pytree whose leaves are (n,) arrays.
         identity: pytree of scalars (the leaves' structure): `combine(identity, e) == e`.
-        block: the block length L (static; default about sqrt(2 n)).
+        block: the block length L (static, at least 2; default `BLOCK`).
 
     Returns:
         The pytree of (n,) inclusive prefixes.
@@ -55,7 +56,7 @@ def scan(combine: Combine, elems: Any, identity: Any, *, block: int | None = Non
         raise ValueError(f"every leaf must have shape ({n},), got {[x.shape for x in leaves]}")
     if n == 0:
         return elems
-    length = _block_length(n) if block is None else max(1, min(int(block), n))
+    length = max(2, min(BLOCK if block is None else int(block), n))
     blocks = -(-n // length)
     pad = blocks * length - n
 
@@ -75,10 +76,10 @@ def scan(combine: Combine, elems: Any, identity: Any, *, block: int | None = Non
     local = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, tail)  # (L, C)
     totals = jax.tree.map(lambda x: x[-1], local)  # (C,)
 
-    def offset_step(carry: Any, total: Any) -> tuple[Any, Any]:
-        return combine(carry, total), carry
-
-    start = jax.tree.map(lambda e, x: jnp.asarray(e, x.dtype), identity, totals)
-    _, offsets = lax.scan(offset_step, start, totals)  # (C,) exclusive prefix
+    # The blocks' offsets: the exclusive prefix of their totals, by this scan again.
+    inclusive = scan(combine, totals, identity, block=block) if blocks > 1 else totals
+    offsets = jax.tree.map(
+        lambda x, e: jnp.concatenate([jnp.full((1,), e, x.dtype), x[:-1]]), inclusive, identity
+    )
     full = combine(jax.tree.map(lambda x: x[None, :], offsets), local)
     return jax.tree.map(lambda x: x.T.reshape(-1)[:n], full)

@@ -31,7 +31,9 @@ MODELS = ("relative", "absolute")
 SLOTS = 2
 """Measurement slots of the EKF per frame step (two: "union" = visible + thermal)."""
 
-_INS = jax.jit(lambda x0, g, a, dt: ins.integrate(x0, g, a, dt, method="euler"))
+# The sequential scan: on a few thousand samples the prefix product saves ~2 ms per run but
+# costs ~1.5 s more to compile (2.3 s against 0.8 s at 2000 samples), and `msjax run` compiles.
+_INS = jax.jit(lambda x0, g, a, dt: ins.integrate(x0, g, a, dt, method="euler", scan="sequential"))
 
 _INITIAL_STATE = jax.jit(eskf.initial_state)  # one compilation instead of ~40 eager kernels
 
