@@ -142,6 +142,13 @@ def format_summary(summary: dict[str, Any]) -> str:
                      "pairs), before -> after:")  # fmt: skip
         for k, v in last["validation"].items():
             lines.append(f"  {k:<24} {_fmt(last['initial_validation'].get(k)):>10} -> {_fmt(v)}")
+    base = summary.get("baselines")
+    if base:
+        lines.append(f"baselines on the same pairs: zero motion t {_fmt(base['zero_motion_t'])} "
+                     f"r {_fmt(base['zero_motion_r'])}; the training set's mean motion t "
+                     f"{_fmt(base['mean_motion_t'])} r {_fmt(base['mean_motion_r'])}: "
+                     + ("beaten in t and r" if base["beats_mean_motion"]
+                        else "NOT beaten in both t and r"))  # fmt: skip
     return "\n".join(lines)
 
 

@@ -121,6 +121,25 @@ def pose_metrics(
             "zero_motion_t": jnp.mean(zt), "zero_motion_r": jnp.mean(zr)}  # fmt: skip
 
 
+def motion_baselines(
+    train_pose: Float[ArrayLike, "m 6"], valid_pose: Float[ArrayLike, "n 6"]
+) -> dict[str, float]:
+    """Mean pose errors on `valid_pose` of the two baselines a pose net must beat.
+
+    Returns `{"zero_motion_t", "zero_motion_r"}` (predicting no motion) and
+    `{"mean_motion_t", "mean_motion_r"}` (predicting the training set's mean motion for every
+    pair), as `pose_metrics` measures them (mean ||t̂ - t|| in m, mean ||r̂ - r|| in rad), as
+    Python floats. A learned model that does not beat the mean motion has learned no more than
+    the average step of its training trajectories.
+    """
+    target = _f32(valid_pose)
+    mean = jnp.mean(_f32(train_pose), axis=0)
+    zt, zr = vector_errors(jnp.zeros_like(target), target)
+    mt, mr = vector_errors(jnp.broadcast_to(mean, target.shape), target)
+    return {"zero_motion_t": float(jnp.mean(zt)), "zero_motion_r": float(jnp.mean(zr)),
+            "mean_motion_t": float(jnp.mean(mt)), "mean_motion_r": float(jnp.mean(mr))}  # fmt: skip
+
+
 def _window(window: int, sigma: float | None) -> Array:
     """Normalised `(window, window)` filter: uniform, or Gaussian with std `sigma` pixels."""
     if sigma is None:

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from msjax.nets import data
+from msjax.nets import data, losses
 from msjax.nets.train import EvaluateFn, LossFn, TrainResult, TrainStatus, fit
 
 Triple = tuple[Callable[..., Any], LossFn, EvaluateFn]
@@ -289,7 +289,9 @@ def run(
     Returns:
         The summary (JSON-serialisable): model, config, steps, seed, initial_loss,
         final_loss (of the last stage: means over its first / last tenth of steps, 1 to 10),
-        validation (last stage's final metrics), status, message, stages (per stage: name,
+        validation (last stage's final metrics), baselines (pose models: the zero-motion and
+        training-mean-motion errors on the same held-out pairs, `losses.motion_baselines`, and
+        `beats_mean_motion`; else None), status, message, stages (per stage: name,
         steps, initial_loss, final_loss, initial_validation, validation, checkpoint), data.
     """
     if name not in REGISTRY:
@@ -347,6 +349,12 @@ def run(
         prev = (res.model, res.state)
     assert res is not None
     last_stage = stages_out[-1]
+    baselines = None
+    if "pose_error_t" in last_stage["validation"]:  # a pose model: its baselines beside it
+        baselines = losses.motion_baselines(train_p.pose, valid_p.pose)
+        v = last_stage["validation"]
+        baselines["beats_mean_motion"] = bool(v["pose_error_t"] < baselines["mean_motion_t"]
+                                              and v["pose_error_r"] < baselines["mean_motion_r"])
     return {
         "model": name,
         "config": config,
@@ -355,6 +363,7 @@ def run(
         "initial_loss": last_stage["initial_loss"],
         "final_loss": last_stage["final_loss"],
         "validation": last_stage["validation"],
+        "baselines": baselines,
         "status": res.status.name,
         "message": res.message,
         "stages": stages_out,

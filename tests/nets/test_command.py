@@ -65,6 +65,14 @@ def test_train_command_end_to_end(tiny_registry, tmp_path, capsys):
     # One sequence of 2 s at 20 fps = 39 pairs, 80% for training.
     assert summary["data"]["train_pairs"] == 31 and summary["data"]["valid_pairs"] == 8
     assert np.isfinite(summary["final_loss"]) and "pose_error_t" in summary["validation"]
+    # The baselines on the same held-out pairs, beside the model's errors (issue 17 item 5).
+    base = summary["baselines"]
+    assert base["zero_motion_t"] == pytest.approx(summary["validation"]["zero_motion_t"])
+    assert 0 < base["mean_motion_t"] < base["zero_motion_t"]  # the car moves forward
+    assert base["beats_mean_motion"] == (
+        summary["validation"]["pose_error_t"] < base["mean_motion_t"]
+        and summary["validation"]["pose_error_r"] < base["mean_motion_r"])
+    assert "the training set's mean motion" in captured.out
     # The summary table and a tqdm bar per stage (tqdm writes to stderr).
     assert "head" in captured.out and "pose_error_t" in captured.out
     assert "tiny all" in captured.err and "tiny head" in captured.err and "10/10" in captured.err

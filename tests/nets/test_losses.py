@@ -77,6 +77,24 @@ def test_pose_terms_and_metrics(rng):
     assert set(with_loss) == {"pose", *metrics} and float(with_loss["pose"]) == float(total)
 
 
+def test_motion_baselines(rng):
+    # Zero motion and the training set's mean motion, on held-out targets: the errors of those
+    # two constant predictions, as pose_metrics measures errors.
+    train, valid = rng.normal(size=(20, 6)) + 1.0, rng.normal(size=(5, 6))
+    got = losses.motion_baselines(train, valid)
+    mean = train.mean(axis=0)
+    want = {"zero_motion_t": np.linalg.norm(valid[:, :3], axis=1).mean(),
+            "zero_motion_r": np.linalg.norm(valid[:, 3:], axis=1).mean(),
+            "mean_motion_t": np.linalg.norm(valid[:, :3] - mean[:3], axis=1).mean(),
+            "mean_motion_r": np.linalg.norm(valid[:, 3:] - mean[3:], axis=1).mean()}  # fmt: skip
+    assert set(got) == set(want)
+    for k, v in want.items():
+        assert isinstance(got[k], float)
+        np.testing.assert_allclose(got[k], v, rtol=1e-6)
+    metrics = losses.pose_metrics(np.zeros((5, 6)), valid)
+    np.testing.assert_allclose(got["zero_motion_t"], float(metrics["pose_error_t"]), rtol=1e-6)
+
+
 # ---------------------------------------------------------------- SSIM
 
 
