@@ -10,10 +10,11 @@ written atomically.
 
 Pipeline (evo's `evo_ape` / `evo_rpe` defaults): read both files; pair poses by nearest timestamp
 within `--max-diff` (by index when either file is in KITTI format, which has no times); align the
-estimate (`--align`); APE translation statistics; RPE when `--delta` is given (on the aligned
-estimate, so a Sim(3) scale applies, as `evo_rpe -as`); KITTI drift when the reference path is at
-least 100 m long (the devkit's 100..800 m segments), or always with `--kitti` (then a path shorter
-than 100 m uses `SHORT_SEGMENTS`, 1..8 m).
+estimate (`--align`, fitted to the first `--n-to-align` poses when given); APE translation
+statistics; RPE when `--delta` is given (on the aligned estimate, so a Sim(3) scale applies,
+as `evo_rpe -as`); KITTI drift when the reference path is at least 100 m long (the devkit's
+100..800 m segments), or always with `--kitti` (then a path shorter than 100 m uses
+`SHORT_SEGMENTS`, 1..8 m).
 """
 
 import argparse
@@ -69,6 +70,8 @@ def read_trajectory(path: str, fmt: str) -> Trajectory:
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register the `eval` sub-command on an argparse `subparsers` object (`func=run`)."""
+    from msjax.cli.args import positive_int
+
     p = subparsers.add_parser(
         "eval",
         help="ATE / RPE / KITTI drift of an estimated trajectory against a reference",
@@ -85,8 +88,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    "extension, .csv -> euroc, else tum)")
     p.add_argument("--ref-format", choices=FORMATS, help="format of REF (overrides --format)")
     p.add_argument("--est-format", choices=FORMATS, help="format of EST (overrides --format)")
-    p.add_argument("--align", choices=("se3", "sim3", "origin", "none"), default="se3",
-                   help="alignment of the estimate to the reference (se3)")
+    p.add_argument("--align", choices=metrics.ALIGNMENTS, default="se3",
+                   help="alignment of the estimate to the reference (se3); posyaw: a yaw "
+                   "about z and a translation, for visual-inertial estimates")
+    p.add_argument("--n-to-align", type=positive_int, metavar="N",
+                   help="fit the alignment to the first N associated poses only (default all)")
     p.add_argument("--delta", type=float, help="RPE pair distance; RPE is computed only if given")
     p.add_argument("--unit", choices=("frames", "m"), default="frames",
                    help="unit of --delta (frames)")
@@ -123,11 +129,16 @@ def evaluate(ref: Trajectory, est: Trajectory, args: argparse.Namespace, by_inde
         )
     r = Trajectory(*(np.asarray(x, np.float64)[ref_idx] for x in ref))
     e = Trajectory(*(np.asarray(x, np.float64)[est_idx] for x in est))
-    if args.align in ("se3", "sim3") and r.num_poses < 3:
+    n_to_align = getattr(args, "n_to_align", None)
+    needed = {"se3": 3, "sim3": 3, "posyaw": 2}.get(args.align, 0)
+    used = r.num_poses if n_to_align is None else min(n_to_align, r.num_poses)
+    if used < needed:
         raise association.AssociationError(
-            f"{args.align} alignment needs >= 3 pairs, got {r.num_poses}"
+            f"{args.align} alignment needs >= {needed} pairs, got {used}"
         )
-    ape = metrics.ate(r, e, align=args.align)
+    if n_to_align is not None and args.align in ("origin", "none"):
+        raise InputError(f"--n-to-align applies to se3, sim3 and posyaw, not {args.align}")
+    ape = metrics.ate(r, e, align=args.align, n_to_align=n_to_align)
     s = ape.alignment
     if not bool(s.valid):
         raise association.AssociationError("degenerate alignment (collinear or static positions)")

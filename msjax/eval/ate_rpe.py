@@ -13,7 +13,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from msjax.eval import association
 from msjax.geometry import quaternion
-from msjax.geometry.alignment import Similarity, umeyama
+from msjax.geometry.alignment import Similarity, umeyama, yaw_alignment
 from msjax.kinematics import Trajectory
 
 STATISTICS = ("rmse", "mean", "median", "std", "min", "max", "sse")
@@ -160,6 +160,8 @@ def statistics(
 
 # --------------------------------------------------------------------------- ATE
 
+ALIGNMENTS = ("se3", "sim3", "posyaw", "origin", "none")
+
 
 def ate(
     ref: TrajectoryLike,
@@ -168,27 +170,33 @@ def ate(
     align: str = "se3",
     relation: str = "translation",
     mask: Bool[ArrayLike, " n"] | None = None,
+    n_to_align: int | None = None,
 ) -> AteResult:
     """Absolute trajectory (pose) error after alignment, as evo's `APE` (`evo_ape`).
 
     The estimate is first aligned to the reference: "se3" Umeyama rigid fit (`evo_ape -a`),
-    "sim3" with scale (`-as`), "origin" `S = Q_0 P_0⁻¹` so that the first poses coincide
-    (`--align_origin`), or "none". Then per pose i (Grupp 2017; Sturm et al. 2012 eq. 3):
-    "translation" `|p'_i - q_i|` (evo's translation part, metres) or "rotation_angle_deg"
-    `angle(R'_iᵀ R^Q_i)` in degrees.
+    "sim3" with scale (`-as`), "posyaw" a yaw about z and a translation (the 4-DoF alignment
+    of visual-inertial estimates, `geometry.alignment.yaw_alignment`), "origin"
+    `S = Q_0 P_0⁻¹` so that the first poses coincide (`--align_origin`), or "none". Then per
+    pose i (Grupp 2017; Sturm et al. 2012 eq. 3): "translation" `|p'_i - q_i|` (evo's
+    translation part, metres) or "rotation_angle_deg" `angle(R'_iᵀ R^Q_i)` in degrees.
 
     Args:
         ref: reference trajectory (n poses), body-to-world, metres.
         est: estimate at the same times (n poses).
-        align: "se3" | "sim3" | "origin" | "none". Static.
+        align: "se3" | "sim3" | "posyaw" | "origin" | "none". Static.
         relation: "translation" | "rotation_angle_deg". Static.
         mask: (n,) poses to use for alignment and statistics (padded inputs); default all.
+        n_to_align: fit the se3, sim3 or posyaw alignment to the first `n_to_align` poses only
+            (evo's `--n_to_align`; the errors are still over all poses). Static.
 
     Returns:
         An `AteResult`. Differentiable w.r.t. both trajectories (the Umeyama fit included).
     """
-    if align not in ("se3", "sim3", "origin", "none"):
-        raise ValueError(f"align must be se3, sim3, origin or none, got {align!r}")
+    if align not in ALIGNMENTS:
+        raise ValueError(f"align must be one of {', '.join(ALIGNMENTS)}, got {align!r}")
+    if n_to_align is not None and n_to_align < 1:
+        raise ValueError(f"n_to_align must be >= 1, got {n_to_align}")
     if relation not in ("translation", "rotation_angle_deg"):
         raise ValueError(f"relation must be translation or rotation_angle_deg, got {relation!r}")
     need_rot = relation != "translation" or align == "origin"
@@ -199,8 +207,11 @@ def ate(
     p_ref, p_est = p_ref.astype(dtype), p_est.astype(dtype)
     n = p_ref.shape[0]
     m = jnp.ones((n,), bool) if mask is None else jnp.asarray(mask, bool)
+    m_fit = m if n_to_align is None else m & (jnp.arange(n) < n_to_align)
     if align in ("se3", "sim3"):
-        s = umeyama(p_est, p_ref, with_scale=align == "sim3", mask=m)
+        s = umeyama(p_est, p_ref, with_scale=align == "sim3", mask=m_fit)
+    elif align == "posyaw":
+        s = yaw_alignment(p_est, p_ref, mask=m_fit)
     elif align == "origin":
         assert r_ref is not None and r_est is not None
         if n == 0:

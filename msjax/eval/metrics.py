@@ -21,6 +21,7 @@ NEES / ANEES / `chi2_band` in `msjax.eval.consistency`; this module re-exports t
 """
 
 from msjax.eval.ate_rpe import (
+    ALIGNMENTS,
     STATISTICS,
     AteResult,
     RpeResult,
@@ -35,6 +36,7 @@ from msjax.eval.drift import KITTI_SEGMENTS, SHORT_SEGMENTS, KittiResult, kitti_
 from msjax.filters.gate import chi2_ppf
 
 __all__ = [
+    "ALIGNMENTS",
     "KITTI_SEGMENTS",
     "SHORT_SEGMENTS",
     "STATISTICS",

@@ -162,3 +162,55 @@ def umeyama(
 
     fn = jnp.vectorize(single, signature="(n,k),(n,k),(n)->(k,k),(k),(),()")
     return Similarity(*fn(a, b, m))
+
+
+def yaw_alignment(
+    src: Float[ArrayLike, "n 3"],
+    dst: Float[ArrayLike, "n 3"],
+    *,
+    mask: Bool[ArrayLike, " n"] | None = None,
+) -> Similarity:
+    """Least-squares 4-DoF transform `dst ≈ R_z(ψ) src + t`: a yaw about z and a translation.
+
+    The alignment visual-inertial estimates need (roll and pitch are observable from gravity,
+    yaw and position are not; "posyaw" of Zhang & Scaramuzza 2018, evo issues #540 and #439).
+    Closed form: with the masked centroids removed, `a_i = src_i - μ_src`, `b_i = dst_i - μ_dst`,
+    `ψ = atan2(Σ (a_x b_y - a_y b_x), Σ (a_x b_x + a_y b_y))` maximises `Σ b_iᵀ R_z(ψ) a_i`,
+    and `t = μ_dst - R_z(ψ) μ_src`.
+
+    Args:
+        src, dst: (n, 3) corresponding points (z is the gravity axis of both frames).
+        mask: (n,) correspondences to use; default all. Non-finite points are dropped.
+
+    Returns:
+        A `Similarity` with scale exactly 1. `valid` needs at least 2 used points whose
+        horizontal spread is not zero (the yaw is then defined); invalid results are `(I, 0, 1)`.
+        Differentiable wherever `valid`.
+    """
+    a, b = (as_float(x) for x in (src, dst))
+    dtype = jnp.result_type(a, b)
+    a, b = a.astype(dtype), b.astype(dtype)
+    if a.ndim != 2 or a.shape[-1] != 3 or a.shape != b.shape:
+        raise ValueError(f"src and dst must have the same shape (n, 3): {a.shape}, {b.shape}")
+    m = jnp.ones(a.shape[:1], bool) if mask is None else jnp.asarray(mask, bool)
+    if m.shape != a.shape[:1]:
+        raise ValueError(f"mask must have shape ({a.shape[0]},), got {m.shape}")
+    m = m & jnp.isfinite(a).all(-1) & jnp.isfinite(b).all(-1)
+    a, b = jnp.where(m[:, None], a, 0.0), jnp.where(m[:, None], b, 0.0)
+    count = jnp.sum(m)
+    w = m.astype(dtype) / jnp.maximum(count, 1).astype(dtype)
+    mu_a, mu_b = w @ a, w @ b
+    ca, cb = a - mu_a[None], b - mu_b[None]
+    sin_sum = jnp.sum(w * (ca[:, 0] * cb[:, 1] - ca[:, 1] * cb[:, 0]))
+    cos_sum = jnp.sum(w * (ca[:, 0] * cb[:, 0] + ca[:, 1] * cb[:, 1]))
+    spread = jnp.sum(w * (ca[:, 0] ** 2 + ca[:, 1] ** 2))
+    scale_ref = jax.lax.stop_gradient(jnp.sum(w * (a[:, 0] ** 2 + a[:, 1] ** 2)))
+    norm = jnp.hypot(sin_sum, cos_sum)
+    valid = (count >= 2) & (spread > 1e3 * jnp.finfo(dtype).eps * scale_ref) & (norm > 0)
+    c = jnp.where(valid, cos_sum / jnp.where(valid, norm, 1.0), 1.0)
+    s = jnp.where(valid, sin_sum / jnp.where(valid, norm, 1.0), 0.0)
+    zero, one = jnp.zeros((), dtype), jnp.ones((), dtype)
+    rotation = jnp.stack([jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]),
+                          jnp.stack([zero, zero, one])])  # fmt: skip
+    translation = jnp.where(valid, mu_b - rotation @ mu_a, 0.0)
+    return Similarity(rotation, translation, one, valid)

@@ -148,6 +148,31 @@ def test_eval_failures_name_both_files(tmp_path, capsys, argv, fragment):
     assert err.count("\n") == 1 and f"{est} against {ref}: " in err and fragment in err
 
 
+def test_eval_posyaw_and_n_to_align(tmp_path, capsys):
+    # An estimate that is the reference turned by a yaw and shifted: --align posyaw undoes it
+    # exactly (ATE ~0); fitted to the first 3 poses only, it still does (the motion is rigid).
+    ref = _tum(tmp_path / "ref.txt", 12)
+    rows = np.loadtxt(ref)
+    c, s_ = np.cos(0.7), np.sin(0.7)
+    xy = rows[:, 1:3] @ np.array([[c, -s_], [s_, c]]).T + [3.0, -2.0]
+    moved = tmp_path / "est.txt"
+    moved.write_text("".join(f"{r[0]:.3f} {x:.9f} {y:.9f} {r[3] + 0.5:.9f} 0 0 0 1\n"
+                             for r, (x, y) in zip(rows, xy, strict=True)))  # fmt: skip
+    js = tmp_path / "out.json"
+    for extra in ([], ["--n-to-align", "3"]):
+        assert _run([ref, str(moved), "--align", "posyaw", "--json", str(js), "--overwrite",
+                     *extra]) == 0  # fmt: skip
+        res = json.loads(js.read_text())
+        assert res["ape"]["rmse"] < 1e-6 and res["alignment"]["scale"] == 1.0
+        rot = np.asarray(res["alignment"]["rotation"])
+        np.testing.assert_allclose(rot[:2, :2], [[c, s_], [-s_, c]], atol=1e-6)
+    capsys.readouterr()
+    assert _run([ref, str(moved), "--align", "origin", "--n-to-align", "3"]) == 2
+    assert "--n-to-align applies to se3, sim3 and posyaw" in capsys.readouterr().err
+    assert _run([ref, str(moved), "--n-to-align", "2"]) == 2
+    assert "se3 alignment needs >= 3 pairs, got 2" in capsys.readouterr().err
+
+
 def test_eval_huge_frame_delta_refused_before_reading(tmp_path, capsys):
     # Checked before any file is read (the files do not exist); no 300-digit integer printed.
     assert _run([str(tmp_path / "a"), str(tmp_path / "b"), "--delta", "1e308"]) == 2

@@ -8,7 +8,7 @@ from evo.core.geometry import umeyama_alignment
 from scipy.spatial.transform import Rotation
 
 from msjax.geometry import so3
-from msjax.geometry.alignment import umeyama
+from msjax.geometry.alignment import umeyama, yaw_alignment
 
 sim = jax.jit(lambda s, d, m: umeyama(s, d, with_scale=True, mask=m))
 rigid = jax.jit(lambda s, d, m: umeyama(s, d, with_scale=False, mask=m))
@@ -155,3 +155,42 @@ def test_float32_and_errors(rng, unchecked):
         umeyama(src, dst[:, :2], with_scale=True)
     with unchecked(), pytest.raises(ValueError, match="mask"):
         umeyama(src, dst, with_scale=True, mask=np.ones(3, bool))
+
+
+def test_yaw_alignment_recovers_a_known_yaw_and_offset(rng):
+    # dst = Rz(psi) src + t exactly: the closed form gives psi and t to rounding, and equals
+    # the 6-DoF Umeyama fit (which has the same optimum here).
+    src = rng.normal(size=(30, 3)) * [5.0, 3.0, 0.5]
+    psi, t = 2.5, np.array([10.0, -4.0, 1.5])
+    rz = Rotation.from_euler("z", psi).as_matrix()
+    dst = src @ rz.T + t
+    s = yaw_alignment(src, dst)
+    assert bool(s.valid) and float(s.scale) == 1.0
+    np.testing.assert_allclose(s.rotation, rz, atol=1e-12)
+    np.testing.assert_allclose(s.translation, t, atol=1e-12)
+    full = umeyama(src, dst, with_scale=False)
+    np.testing.assert_allclose(s.rotation, full.rotation, atol=1e-9)
+    # A roll between the frames is not removed (4 DoF): the residual stays, where SE(3) fits.
+    tilted = dst @ Rotation.from_euler("x", 0.2).as_matrix().T
+    four = yaw_alignment(src, tilted)
+    res = tilted - (src @ np.asarray(four.rotation).T + np.asarray(four.translation))
+    assert np.abs(res).max() > 0.1
+    six = umeyama(src, tilted, with_scale=False)
+    res6 = tilted - (src @ np.asarray(six.rotation).T + np.asarray(six.translation))
+    assert np.abs(res6).max() < 1e-9
+    # Least squares with noise: psi within the noise, better than any nearby yaw.
+    noisy = dst + 0.01 * rng.normal(size=dst.shape)
+    fit = yaw_alignment(src, noisy)
+    cost = lambda r, tr: np.sum((noisy - src @ r.T - tr) ** 2)  # noqa: E731
+    best = cost(np.asarray(fit.rotation), np.asarray(fit.translation))
+    for d in (-1e-3, 1e-3):
+        r = Rotation.from_euler("z", psi + d).as_matrix()
+        assert cost(r, noisy.mean(0) - src.mean(0) @ r.T) > best
+    # Mask and degenerate cases: one point, or all points on the z axis, are invalid.
+    masked = yaw_alignment(src, np.where(np.arange(30)[:, None] < 20, dst, 1e6),
+                           mask=np.arange(30) < 20)  # fmt: skip
+    np.testing.assert_allclose(masked.rotation, rz, atol=1e-12)
+    assert not bool(yaw_alignment(src[:1], dst[:1]).valid)
+    vertical = np.stack([np.zeros(5), np.zeros(5), np.arange(5.0)], 1)
+    bad = yaw_alignment(vertical, vertical + 1.0)
+    assert not bool(bad.valid) and np.allclose(bad.rotation, np.eye(3))
