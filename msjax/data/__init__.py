@@ -7,7 +7,7 @@ is the thesis's multispectral data set as a deterministic simulator (`synthetic.
 `synthetic.sequence`).
 """
 
-from msjax.data import euroc, kitti, ms2, render, scene, synthetic, tno, trajectories, tum
+from msjax.data import euroc, kalibr, kitti, ms2, render, scene, synthetic, tno, trajectories, tum
 from msjax.data._text import DataFormatError
 from msjax.data.calibration import CameraCalibration, Frame, RigCalibration
 from msjax.data.sequence import (
@@ -31,6 +31,7 @@ __all__ = [
     "Sequence",
     "Trajectory",
     "euroc",
+    "kalibr",
     "kitti",
     "ms2",
     "render",

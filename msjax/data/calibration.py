@@ -28,7 +28,9 @@ class CameraCalibration:
         camera: pinhole intrinsics (of the images as stored).
         resolution: (width, height) in pixels.
         body_from_camera: `T_bc`, camera to body (IMU) frame.
-        distortion: radial-tangential coefficients `[k1, k2, p1, p2]` (zeros if rectified).
+        distortion: the 4 coefficients of `distortion_model` (zeros if rectified).
+        distortion_model: "radtan" (radial-tangential `[k1, k2, p1, p2]`, OpenCV's and EuRoC's)
+            or "equidistant" (fisheye `[k1, k2, k3, k4]`, Kalibr's name for OpenCV's fisheye).
     """
 
     name: str
@@ -37,10 +39,14 @@ class CameraCalibration:
     resolution: tuple[int, int]
     body_from_camera: se3.Pose
     distortion: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4))
+    distortion_model: str = "radtan"
 
     def __post_init__(self):
         if self.modality not in MODALITIES:
             raise InputError(f"camera {self.name}: modality must be visible or thermal")
+        if self.distortion_model not in ("radtan", "equidistant"):
+            raise InputError(f"camera {self.name}: distortion_model must be radtan or "
+                             f"equidistant, got {self.distortion_model!r}")  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
