@@ -7,7 +7,19 @@ is the thesis's multispectral data set as a deterministic simulator (`synthetic.
 `synthetic.sequence`).
 """
 
-from msjax.data import euroc, kalibr, kitti, ms2, render, scene, synthetic, tno, trajectories, tum
+from msjax.data import (
+    euroc,
+    kalibr,
+    kitti,
+    ms2,
+    render,
+    rosbag,
+    scene,
+    synthetic,
+    tno,
+    trajectories,
+    tum,
+)
 from msjax.data._text import DataFormatError
 from msjax.data.calibration import CameraCalibration, Frame, RigCalibration
 from msjax.data.sequence import (
@@ -32,6 +44,7 @@ __all__ = [
     "Trajectory",
     "euroc",
     "kalibr",
+    "rosbag",
     "kitti",
     "ms2",
     "render",
