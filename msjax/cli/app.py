@@ -22,7 +22,15 @@ from msjax.cli.args import (
     resolution,
     seed_int,
 )
-from msjax.cli.commands import RUN_DURATION, RUN_SEQUENCE, info, ransac, run, simulate
+from msjax.cli.commands import (
+    RUN_DURATION,
+    RUN_SEQUENCE,
+    SIMULATE_FORMATS,
+    info,
+    ransac,
+    run,
+    simulate,
+)
 from msjax.errors import InputError
 
 
@@ -98,10 +106,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "simulate",
-        help="render a synthetic grid sequence into an EuRoC/ASL folder",
+        help="render a synthetic grid sequence into an EuRoC/ASL folder or a ROS bag",
         description="Renders one of the 32 synthetic sequences traj{1-4}-{none,visible,thermal,"
         "both}-{empty,objects} (4 cameras, 200 Hz IMU, ground truth) and writes it as an "
-        "EuRoC/ASL folder (PNG images, csv, YAML) that other VIO tools can read.",
+        "EuRoC/ASL folder (PNG images, csv, YAML; --format euroc, the default) or as a ROS bag "
+        "(--format rosbag2, mcap or rosbag1) with its Kalibr camchain-imucam.yaml and imu.yaml "
+        "and the ground truth as a TUM file, that other VIO tools can read.",
     )
     p.add_argument("name", type=grid_name, help="sequence name, e.g. traj1-none-empty")
     p.add_argument("--out", required=True, help="output folder (mav0/ is created inside)")
@@ -120,6 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--resolution", type=resolution, default=None,
         help="visible WxH (640x480); thermal scales with it",
     )  # fmt: skip
+    p.add_argument("--format", choices=SIMULATE_FORMATS, default="euroc",
+                   help="euroc (default), rosbag2 (sqlite3), mcap or rosbag1")
     p.add_argument("--no-cache", action="store_true", help="do not keep rendered frames cached")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=simulate)

@@ -80,9 +80,13 @@ def simulate(args: argparse.Namespace) -> int:
             synthetic.render_all(seq, progress=not args.quiet)
             # The folder is written beside its place, then renamed into it: an interrupted
             # write leaves no half folder, and no earlier run's files sit beside the new ones.
+            fmt = getattr(args, "format", "euroc")
             with files.atomic_dir(args.out, command="simulate", overwrite=args.overwrite) as tmp:
-                euroc.write_sequence(seq, tmp)
-            base = os.path.join(args.out, "mav0")
+                if fmt == "euroc":
+                    euroc.write_sequence(seq, tmp)
+                else:
+                    _write_bag(seq, tmp, fmt)
+            base = os.path.join(args.out, "mav0" if fmt == "euroc" else "")
         finally:
             if args.no_cache:
                 if previous is None:
@@ -97,6 +101,27 @@ def simulate(args: argparse.Namespace) -> int:
     for modality, (t0, t1) in seq.metadata.get("interference", {}).items():  # type: ignore[attr-defined]
         print(f"  {modality} interference from {t0:.1f} s to {t1:.1f} s")
     return 0
+
+
+SIMULATE_FORMATS = ("euroc", "rosbag2", "mcap", "rosbag1")
+
+
+def _write_bag(seq, folder: str | os.PathLike, fmt: str) -> None:
+    """`<name>.bag` (ROS 1) or the `<name>` folder (ROS 2), Kalibr files and TUM ground truth."""
+    from msjax.data import kalibr, rosbag, tum
+    from msjax.vio import params
+
+    bag = os.path.join(folder, seq.name + (".bag" if fmt == "rosbag1" else ""))
+    topics = rosbag.write(bag, seq, fmt=fmt)
+    kalibr.write_camchain(os.path.join(folder, "camchain-imucam.yaml"), seq.rig,
+                          rostopic=topics)  # fmt: skip
+    import numpy as np
+
+    noise = params.for_sequence(seq).noise()
+    rate = float(1.0 / np.median(np.diff(np.asarray(seq.imu.timestamps))))
+    kalibr.write_imu(os.path.join(folder, "imu.yaml"), noise, rostopic=topics["imu"],
+                     update_rate=rate)  # fmt: skip
+    tum.write_tum(os.path.join(folder, "groundtruth.txt"), seq.groundtruth.trajectory)
 
 
 RUN_SEQUENCE = "traj1-none-empty"

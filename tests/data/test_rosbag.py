@@ -141,3 +141,35 @@ def test_kalibr_topics_name_the_bag_topics(tmp_path, rng):
     back = rosbag.read(tmp_path / "k", chain.rig, camera_topics=chain.rostopic)
     assert back.stereo_pairs == {"multispectral": ("cam0", "cam1")}
     assert np.array_equal(back.cameras["cam1"].images[4], seq.cameras["cam1"].images[4])
+
+
+@pytest.mark.slow
+def test_simulate_writes_a_bag_with_kalibr_files_that_reads_back(tmp_path, capsys):
+    # `msjax simulate --format F`: the grid sequence as a bag, camchain-imucam.yaml, imu.yaml and
+    # the ground truth; read back through the Kalibr files' topics, the same arrays as the
+    # synthetic loader's (images bit for bit, IMU to float64 exactly).
+    from msjax import cli
+    from msjax.data import synthetic, tum
+
+    seq = synthetic.sequence("traj1-none-empty", duration=0.5, resolution=(64, 48))
+    for fmt in ("mcap", "rosbag1"):
+        out = tmp_path / fmt
+        argv = ["simulate", "traj1-none-empty", "--duration", "0.5", "--resolution", "64x48",
+                "--format", fmt, "--out", str(out), "--quiet"]  # fmt: skip
+        assert cli.main(argv) == 0
+        chain = kalibr.read_camchain(out / "camchain-imucam.yaml")
+        noise = kalibr.read_imu(out / "imu.yaml")
+        bag = out / ("traj1-none-empty.bag" if fmt == "rosbag1" else "traj1-none-empty")
+        back = rosbag.read(bag, chain.rig, camera_topics=chain.rostopic, imu_topic=noise.rostopic)
+        assert sorted(back.stereo_pairs) == ["multispectral", "thermal", "visible"]
+        for key, name in zip(chain.rig.cameras, seq.cameras, strict=True):
+            np.testing.assert_allclose(back.cameras[key].timestamps, seq.cameras[name].timestamps,
+                                       atol=1e-9)  # fmt: skip
+            for k in (0, len(seq.cameras[name].images) - 1):
+                assert np.array_equal(back.cameras[key].images[k], seq.cameras[name].images[k])
+        np.testing.assert_array_equal(back.imu.gyro, np.asarray(seq.imu.gyro))
+        assert noise.update_rate == pytest.approx(200.0)
+        gt = tum.read_tum(out / "groundtruth.txt")
+        np.testing.assert_allclose(gt.positions, np.asarray(seq.groundtruth.trajectory.positions),
+                                   atol=1e-12)  # fmt: skip
+    capsys.readouterr()
