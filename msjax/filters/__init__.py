@@ -4,7 +4,19 @@ and its RTS smoother.
 Imports only `msjax.geometry` (STYLE.md "Layout").
 """
 
-from msjax.filters import eskf, gate, imu, ins, measurements, preintegration, smoother, state
+from msjax.filters import (
+    eskf,
+    gate,
+    imu,
+    increments,
+    initialization,
+    ins,
+    measurements,
+    preintegration,
+    prefix,
+    smoother,
+    state,
+)
 from msjax.filters.eskf import (
     FilterState,
     NoiseParams,
