@@ -45,6 +45,10 @@ cam1:
   resolution: [752, 480]
 """
 
+# The same chain with cam1 a pinhole camera (its omni intrinsics minus the mirror parameter).
+PINHOLE_CAMCHAIN = WIKI_CAMCHAIN.replace("camera_model: omni", "camera_model: pinhole").replace(
+    "[0.80065662, 833.006, 830.345, 373.850, 253.749]", "[833.006, 830.345, 373.850, 253.749]")
+
 # Kalibr's input imu.yaml (wiki), flat.
 WIKI_IMU = """\
 #Accelerometers
@@ -68,8 +72,7 @@ def test_reads_kalibrs_documented_camchain(tmp_path):
     with pytest.raises(InputError, match="cam1: camera_model 'omni' is not supported"):
         kalibr.read_camchain(path)
     # The same chain with cam1 a pinhole camera reads; T_bc is the inverse of T_cam_imu.
-    pinhole = WIKI_CAMCHAIN.replace("camera_model: omni", "camera_model: pinhole").replace(
-        "[0.80065662, 833.006, 830.345, 373.850, 253.749]", "[833.006, 830.345, 373.850, 253.749]")
+    pinhole = PINHOLE_CAMCHAIN
     path.write_text(pinhole)
     chain = kalibr.read_camchain(path)
     cam0, cam1 = chain.rig.cameras["cam0"], chain.rig.cameras["cam1"]
@@ -169,8 +172,7 @@ def test_synthetic_rig_round_trip_and_parameter_route(tmp_path):
     (lambda t: "cam0: [1, 2", "not YAML"),
 ])  # fmt: skip
 def test_bad_camchains_are_refused_with_the_file_named(tmp_path, edit, message):
-    pinhole = WIKI_CAMCHAIN.replace("camera_model: omni", "camera_model: pinhole").replace(
-        "[0.80065662, 833.006, 830.345, 373.850, 253.749]", "[833.006, 830.345, 373.850, 253.749]")
+    pinhole = PINHOLE_CAMCHAIN
     path = tmp_path / "bad.yaml"
     path.write_text(edit(pinhole))
     with pytest.raises(InputError, match=message) as err:
