@@ -100,6 +100,44 @@ def missing_data(what: str = "real data") -> None:
     pytest.skip(message)
 
 
+def _max_map_count() -> int:
+    try:
+        return int(pathlib.Path("/proc/sys/vm/max_map_count").read_text())
+    except (OSError, ValueError):
+        return 0
+
+
+MAPPING_BUDGET = _max_map_count() // 2
+"""Half the kernel's limit of memory mappings per process (`vm.max_map_count`, 65530 by default;
+0 where there is no /proc)."""
+
+
+def _mappings() -> int:
+    try:
+        return pathlib.Path("/proc/self/maps").read_bytes().count(b"\n")
+    except OSError:
+        return 0
+
+
+def pytest_runtest_teardown(item, nextitem):
+    """Frees the compiled programs of earlier tests when the worker holds too many mappings.
+
+    XLA:CPU keeps each compiled program's machine code in its own memory mappings (about 8 per
+    program), and a compiled program lives as long as JAX's caches hold it. A test worker that
+    compiled some 8000 programs reached the kernel's `vm.max_map_count` and LLVM aborted in
+    the next compilation ("Unable to allocate section memory!", the slow pass's worker crash in
+    `tests/vio/test_stereo_vo.py::test_vmap_equals_single`, with 65532 mappings in its core
+    dump). Past half the limit, `jax.clear_caches()` drops the cached programs (a later test
+    that needs one again reads it from the session's persistent compile cache); measured: 1500
+    programs held 12498 mappings, 537 after the clear.
+    """
+    if MAPPING_BUDGET and _mappings() > MAPPING_BUDGET:
+        import gc
+
+        jax.clear_caches()
+        gc.collect()
+
+
 def pytest_sessionstart(session):
     if REQUIRE_DATA and data_dir() is None:
         raise pytest.UsageError(
