@@ -3,6 +3,7 @@
 import argparse
 import json
 import os
+import socket
 import subprocess
 import sys
 import textwrap
@@ -91,23 +92,66 @@ _SHARDED = textwrap.dedent(
 )
 
 
+@pytest.fixture(scope="module")
+def local_seven():
+    """6 runs of key 7 in one process, one chunk: the reference of the sharded tests."""
+    return montecarlo.study(jax.random.key(7), num_runs=6, seconds=2.0, imu_rate=100.0,
+                            vo_rate=10.0, chunk_size=6, progress=False)  # fmt: skip
+
+
+def _same_runs(other: dict, local) -> None:
+    # Same runs, same float64 operations per run; only the batching differs (1e-9, brief).
+    np.testing.assert_allclose(other["pe"], local.position_error_mean, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(other["he"], local.heading_error_std, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(other["series"], local.anees_series, rtol=1e-9)
+    assert abs(other["anees"] - local.anees) <= 1e-9 * abs(local.anees)
+
+
 # Slow: compiles the sharded study on a device mesh, ~35 s on 2 cores.
 @pytest.mark.slow
-def test_sharded_matches_unsharded():
+def test_sharded_matches_unsharded(local_seven):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
                JAX_ENABLE_X64="1", JAX_PLATFORMS="cpu")  # fmt: skip
     proc = subprocess.run([sys.executable, "-c", _SHARDED], env=env, capture_output=True,
                           text=True, timeout=300, check=False)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
-    sharded = json.loads(proc.stdout.strip().splitlines()[-1])
     # 6 runs, chunks of 3 padded to 4 on 4 devices: padding and sharding must not change a run.
-    local = montecarlo.study(jax.random.key(7), num_runs=6, seconds=2.0, imu_rate=100.0,
-                             vo_rate=10.0, chunk_size=6, progress=False)  # fmt: skip
-    # Same runs, same float64 operations per run; only the batching differs (1e-9, brief).
-    np.testing.assert_allclose(sharded["pe"], local.position_error_mean, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(sharded["he"], local.heading_error_std, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(sharded["series"], local.anees_series, rtol=1e-9)
-    assert abs(sharded["anees"] - local.anees) <= 1e-9 * abs(local.anees)
+    _same_runs(json.loads(proc.stdout.strip().splitlines()[-1]), local_seven)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+# Slow: two JAX processes compile the sharded study, ~60 s on 2 cores.
+@pytest.mark.slow
+def test_two_processes_match_one(tmp_path, local_seven):
+    """`msjax montecarlo` as two `jax.distributed` processes on 127.0.0.1 (one CPU device each)."""
+    out = tmp_path / "two.json"
+    argv = [sys.executable, "-m", "msjax", "montecarlo", "--seed", "7", "--runs", "6",
+            "--seconds", "2", "--rate", "100", "--vo-rate", "10", "--chunk", "3", "--quiet",
+            "--coordinator", f"127.0.0.1:{_free_port()}", "--num-processes", "2"]  # fmt: skip
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    procs = [subprocess.Popen([*argv, "--process-id", str(i), *(["--json", str(out)] * (i == 0))],
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in (0, 1)]  # fmt: skip
+    texts = [p.communicate(timeout=400) for p in procs]
+    for p, (stdout, stderr) in zip(procs, texts, strict=True):
+        assert p.returncode == 0, stdout[-1000:] + stderr[-3000:]
+    assert "2 processes, 2 devices" in texts[0][0]
+    assert "process 1 of 2: done" in texts[1][0] and not list(tmp_path.glob("*.tmp*"))
+    report = json.loads(out.read_text())
+    assert report["processes"] == 2 and report["devices"] == 2 and report["runs"] == 6
+    # Each process ran its half of each chunk of 3 (padded to 4) and both gathered all six.
+    # The JSON holds the curves at the VO steps: compare them with the local study's (1e-9).
+    local = local_seven.to_json()
+    for name, values in local["curves"].items():
+        np.testing.assert_allclose(report["curves"][name], values, rtol=1e-9, atol=1e-12)
+    assert abs(report["anees"] - local["anees"]) <= 1e-9 * abs(local["anees"])
+    assert report["status_counts"] == local["status_counts"]
 
 
 @pytest.mark.parametrize(
@@ -140,6 +184,13 @@ def test_command_bad_arguments_exit_with_message(tmp_path):
         (["--json", str(tmp_path)], "is a folder"),
         (["--json", str(tmp_path / "notes.json")], "pass --overwrite"),
         (["--plot", str(tmp_path / "mine")], "pass --overwrite"),
+        (["--coordinator", "127.0.0.1:1234"], "go together"),
+        (["--coordinator", "localhost", "--num-processes", "2", "--process-id", "0"],
+         "must be HOST:PORT"),
+        (["--coordinator", "h:1", "--num-processes", "0", "--process-id", "0"],
+         "--num-processes must be in"),
+        (["--coordinator", "h:1", "--num-processes", "2", "--process-id", "2"],
+         r"--process-id must be in \[0, 2\)"),
     ):
         args = parser.parse_args(["montecarlo", *argv, "--quiet"])
         with pytest.raises(InputError, match=match):

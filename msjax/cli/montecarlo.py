@@ -4,6 +4,10 @@ The drift and consistency study prints ANEES with its band, the final position e
 time per run, and writes JSON (`--json`) and PNG plots (`--plot`); `--faults` runs the fault
 study (`msjax.studies.faults`) and prints one row per fault class. Outputs are checked before
 any work and written atomically; a file msjax did not write is replaced only with `--overwrite`.
+
+`--coordinator HOST:PORT --num-processes N --process-id I` runs the study as one of N JAX
+processes (`jax.distributed`, on one machine or several): the runs are sharded over the devices
+of all processes, and process 0 prints and writes the results, which every process computes.
 """
 
 from __future__ import annotations
@@ -95,6 +99,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="replace --json/--plot files that msjax did not write")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_fault_arguments(p)
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="run as one of several JAX processes (jax.distributed): process 0's "
+                   "address; with --num-processes and --process-id")  # fmt: skip
+    p.add_argument("--num-processes", type=int, default=None, help="number of JAX processes")
+    p.add_argument("--process-id", type=int, default=None, help="this process's rank, 0..N-1")
     p.set_defaults(func=run_command)
     return p
 
@@ -108,7 +117,32 @@ def _add_fault_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"comma-separated fault classes (all: {names})")  # fmt: skip
 
 
-def _faults_command(args: argparse.Namespace) -> int:
+def _distributed(args: argparse.Namespace) -> tuple[int, int]:
+    """Checks `--coordinator/--num-processes/--process-id`, joins the processes when given, and
+    returns `(process id, process count)` ((0, 1) alone)."""
+    given = [args.coordinator is not None, args.num_processes is not None,
+             args.process_id is not None]  # fmt: skip
+    if not any(given):
+        return 0, 1
+    if not all(given):
+        raise InputError("msjax montecarlo: --coordinator, --num-processes and --process-id "
+                         "go together")  # fmt: skip
+    host, _, port = str(args.coordinator).rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise InputError(f"msjax montecarlo: --coordinator must be HOST:PORT, got "
+                         f"{args.coordinator!r}")  # fmt: skip
+    if not 1 <= args.num_processes <= 4096:
+        raise InputError(f"msjax montecarlo: --num-processes must be in [1, 4096], got "
+                         f"{args.num_processes}")  # fmt: skip
+    if not 0 <= args.process_id < args.num_processes:
+        raise InputError(f"msjax montecarlo: --process-id must be in [0, {args.num_processes}), "
+                         f"got {args.process_id}")  # fmt: skip
+    jax.distributed.initialize(coordinator_address=args.coordinator,
+                               num_processes=args.num_processes, process_id=args.process_id)
+    return args.process_id, args.num_processes
+
+
+def _faults_command(args: argparse.Namespace, rank: int = 0) -> int:
     """`msjax montecarlo --faults`: the fault study's table, and its JSON with `--json`."""
     if args.plot is not None:
         raise InputError("msjax montecarlo: --plot is not available with --faults")
@@ -124,6 +158,9 @@ def _faults_command(args: argparse.Namespace) -> int:
     except ValueError as err:
         raise InputError(f"msjax montecarlo: {err}") from None
     assert isinstance(result, fault_injection.FaultStudyResult)
+    if rank != 0:
+        print(f"process {rank}: done (process 0 prints and writes the results)")
+        return 0
     print(f"{args.runs} runs over {len(classes)} fault classes, {args.sequence}, "
           f"{args.seconds:g} s at {args.rate:g} Hz IMU / {args.vo_rate:g} Hz VO")  # fmt: skip
     print(result.table())
@@ -153,6 +190,10 @@ def run_command(args: argparse.Namespace) -> int:
                                 ("--vo-rate", args.vo_rate, 1000.0)):  # fmt: skip
         if not (math.isfinite(value) and 0.0 < value <= most):
             raise InputError(f"msjax montecarlo: {option} must be in (0, {most:g}], got {value}")
+    rank, processes = _distributed(args)
+    if rank != 0:  # every process computes the results; process 0 prints and writes them
+        args.json = args.plot = None
+        args.quiet = True
     if args.json is not None and not pathlib.Path(args.json).parent.is_dir():
         raise InputError(f"msjax montecarlo: folder of --json {args.json} does not exist")
     if args.json is not None:
@@ -165,7 +206,7 @@ def run_command(args: argparse.Namespace) -> int:
         for path in plot_paths(args.plot):
             files.check_output_file(path, what="--plot", overwrite=args.overwrite)
     if getattr(args, "faults", False):
-        return _faults_command(args)
+        return _faults_command(args, rank)
     try:
         result = study(
             jax.random.key(args.seed),
@@ -181,10 +222,14 @@ def run_command(args: argparse.Namespace) -> int:
     except ValueError as err:
         raise InputError(f"msjax montecarlo: {err}") from None
     assert isinstance(result, StudyResult)  # no faults: the drift study
+    if rank != 0:
+        print(f"process {rank} of {processes}: done (process 0 prints and writes the results)")
+        return 0
     report = result.to_json()
     lo, hi = result.anees_band
-    print(f"{result.config['runs']} runs, {args.mode} mode, {args.sequence}, "
-          f"{args.seconds:g} s at {args.rate:g} Hz IMU / {args.vo_rate:g} Hz VO")  # fmt: skip
+    where = f", {processes} processes, {len(jax.devices())} devices" if processes > 1 else ""
+    print(f"{result.config['runs']} runs, {args.mode} mode, {args.sequence}, {args.seconds:g} s "
+          f"at {args.rate:g} Hz IMU / {args.vo_rate:g} Hz VO{where}")  # fmt: skip
     print(f"  ANEES (6-dof pose) {result.anees:.3f}, 95% band [{lo:.3f}, {hi:.3f}], "
           f"{100 * result.fraction_inside_band:.1f}% of steps inside")  # fmt: skip
     m, s = result.final_position_error

@@ -8,10 +8,13 @@ Scale-out: `study` runs the runs in chunks, each one jitted call of a `vmap` ove
 `len(jax.devices()) > 1` each chunk is sharded along the run axis over a
 `jax.sharding.Mesh` of all devices (runs padded to a multiple of the device count, padding
 dropped). Every run's randomness is `fold_in(key, run_index)`, so results do not depend on the
-chunking or the device count. Multi-host: call `jax.distributed.initialize()` in every process
-before `study` (e.g. one process per host under SLURM or with
-`coordinator_address=..., num_processes=..., process_id=...`); `jax.devices()` then lists the
-devices of all hosts and the same code shards over all of them.
+chunking or the device count. Several processes (one per host, or several on one machine): call
+`jax.distributed.initialize()` in every process before `study` (under SLURM without arguments, or
+with `coordinator_address=..., num_processes=..., process_id=...`; `msjax montecarlo
+--coordinator HOST:PORT --num-processes N --process-id I`); `jax.devices()` then lists the
+devices of all processes, each process runs its share of every chunk, and every process returns
+all runs' statistics, the same as one process would (`tests/test_montecarlo.py` runs two
+processes on 127.0.0.1).
 
 Faults (`study(..., faults=FaultOptions(...))`, `msjax montecarlo --faults`,
 `msjax.studies.faults`): the runs are split evenly over the fault classes (contiguous run indices,
@@ -26,7 +29,7 @@ import dataclasses
 import functools
 import platform
 import time
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -147,6 +150,7 @@ class StudyResult(NamedTuple):
             "compile_seconds": self.compile_seconds,
             "status_counts": self.status_counts,
             "devices": len(jax.devices()),
+            "processes": jax.process_count(),
             "machine": f"{platform.machine()} {platform.system()} {platform.python_version()}",
             "curves": {
                 "time": curve(self.times),
@@ -218,9 +222,9 @@ def study(
                             chunk_size=chunk_size, progress=progress, devs=devs)  # fmt: skip
     fn = _chunk_fn(mode, model)
     index_example = jnp.arange(chunk, dtype=jnp.int32)
-    jitted, place = _sharded(fn, devs, 2)
+    sharded = _Sharded(fn, devs, 2)
     start = time.perf_counter()
-    compiled = jitted.lower(key, place(index_example), scen, params).compile()
+    compiled = sharded.lower(key, index_example, scen, params)
     compile_seconds = time.perf_counter() - start
     starts = list(range(0, num_runs, chunk))
     parts: list[dict] = []
@@ -232,7 +236,7 @@ def study(
     start = time.perf_counter()
     for s in starts:
         indices = jnp.arange(s, s + chunk, dtype=jnp.int32)
-        out = jax.device_get(compiled(key, place(indices), scen, params))
+        out = sharded.run(compiled, key, indices, scen, params)
         keep = min(chunk, num_runs - s)
         parts.append({k: np.asarray(v)[:keep] for k, v in out.items()})
         if bar is not None:
@@ -244,21 +248,70 @@ def study(
     return _statistics(config, scen, res, elapsed / num_runs, compile_seconds, num_runs)
 
 
-def _sharded(fn, devs: list, num_shared: int):
-    """`(jitted, place)`: `fn(key, indices, *shared)` jitted, its run axis sharded over `devs`."""
-    if len(devs) == 1:
-        return jax.jit(fn), lambda indices: indices
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+class _Sharded:
+    """A chunk function `fn(key, run indices, *shared)` jitted with its run axis sharded over
+    `devs` (one device: plain `jit`). `lower(...)` compiles it; `run(compiled, ...)` returns the
+    per-run outputs as numpy arrays.
 
-    mesh = Mesh(np.array(devs), ("runs",))
-    runs_sharding = NamedSharding(mesh, PartitionSpec("runs"))
-    replicated = NamedSharding(mesh, PartitionSpec())
-    jitted = jax.jit(
-        fn,
-        in_shardings=(replicated, runs_sharding, *[replicated] * num_shared),
-        out_shardings=runs_sharding,
-    )
-    return jitted, lambda indices: jax.device_put(indices, runs_sharding)
+    Several processes (`jax.distributed`, `mesh.is_multi_process`): each process passes the
+    same arguments; they become global arrays from this process's pieces
+    (`jax.make_array_from_callback`: the run indices split over the devices, the shared
+    arguments replicated, the key as its raw data), and every process gets all runs' outputs
+    back (`multihost_utils.process_allgather`). So `study` returns the same result in every
+    process, equal to the single-process one.
+    """
+
+    def __init__(self, fn, devs: list, num_shared: int):
+        self.multi = False
+        self.runs: Any = None  # the run axis's sharding (None: one device)
+        if len(devs) == 1:
+            self.jitted = jax.jit(fn)
+            return
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        mesh = Mesh(np.array(devs), ("runs",))
+        self.runs = NamedSharding(mesh, PartitionSpec("runs"))
+        self.replicated = NamedSharding(mesh, PartitionSpec())
+        self.multi = bool(mesh.is_multi_process)
+        self.impl: Any = None  # the key's implementation, set by `_args` (multi-process)
+        self.jitted = jax.jit(
+            self._keyed(fn) if self.multi else fn,  # the key arrives as its raw data
+            in_shardings=(self.replicated, self.runs, *[self.replicated] * num_shared),
+            out_shardings=self.runs,
+        )
+
+    def _keyed(self, fn):
+        def keyed(data, indices, *shared):
+            return fn(jax.random.wrap_key_data(data, impl=self.impl), indices, *shared)
+
+        return keyed
+
+    def _global(self, x, sharding):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+
+    def _args(self, key, indices, shared):
+        if self.runs is None:
+            return (key, indices, *shared)
+        if not self.multi:
+            return (key, jax.device_put(indices, self.runs), *shared)
+        self.impl = jax.random.key_impl(key)
+        data = self._global(jax.random.key_data(key), self.replicated)
+        share = functools.partial(self._global, sharding=self.replicated)
+        return (data, self._global(indices, self.runs), *jax.tree.map(share, tuple(shared)))
+
+    def lower(self, key, indices, *shared):
+        """The compiled chunk function for these argument shapes."""
+        return self.jitted.lower(*self._args(key, indices, shared)).compile()
+
+    def run(self, compiled, key, indices, *shared) -> dict:
+        """`compiled`'s per-run outputs on the runs `indices`, as numpy arrays."""
+        out = compiled(*self._args(key, indices, shared))
+        if self.multi:
+            from jax.experimental import multihost_utils
+
+            out = multihost_utils.process_allgather(out, tiled=True)
+        return jax.device_get(out)
 
 
 @functools.cache
@@ -308,14 +361,14 @@ def _fault_study(key, config, scen, params, options, *, num_runs, chunk_size, pr
     dtype = scen.kinematics.positions.dtype
     table = options.table(dtype)
     guards = jnp.asarray([options.gate(), options.accel_limit, options.gyro_limit], dtype)
-    jitted, place = _sharded(_fault_chunk_fn(), devs, 4)
+    sharded = _Sharded(_fault_chunk_fn(), devs, 4)
 
     def row(c):
         return jax.tree_util.tree_map(lambda a: a[c], table)
 
     index_example = jnp.arange(chunk, dtype=jnp.int32)
     start = time.perf_counter()
-    compiled = jitted.lower(key, place(index_example), row(0), scen, params, guards).compile()
+    compiled = sharded.lower(key, index_example, row(0), scen, params, guards)
     compile_seconds = time.perf_counter() - start
     bar = None
     if progress:
@@ -328,7 +381,7 @@ def _fault_study(key, config, scen, params, options, *, num_runs, chunk_size, pr
         start = time.perf_counter()
         for s in range(0, per[c], chunk):
             indices = jnp.arange(first[c] + s, first[c] + s + chunk, dtype=jnp.int32)
-            out = jax.device_get(compiled(key, place(indices), row(c), scen, params, guards))
+            out = sharded.run(compiled, key, indices, row(c), scen, params, guards)
             keep = min(chunk, per[c] - s)
             parts.append({k: np.asarray(v)[:keep] for k, v in out.items()})
             if bar is not None:
