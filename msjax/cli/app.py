@@ -106,12 +106,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "simulate",
-        help="render a synthetic grid sequence into an EuRoC/ASL folder or a ROS bag",
+        help="render a synthetic grid sequence into an EuRoC folder, a ROS bag or a KITTI folder",
         description="Renders one of the 32 synthetic sequences traj{1-4}-{none,visible,thermal,"
         "both}-{empty,objects} (4 cameras, 200 Hz IMU, ground truth) and writes it as an "
         "EuRoC/ASL folder (PNG images, csv, YAML; --format euroc, the default) or as a ROS bag "
         "(--format rosbag2, mcap or rosbag1) with its Kalibr camchain-imucam.yaml and imu.yaml "
-        "and the ground truth as a TUM file, that other VIO tools can read.",
+        "and the ground truth as a TUM file, that other VIO tools can read, or its visible pair "
+        "as a KITTI odometry folder (--format kitti).",
     )
     p.add_argument("name", type=grid_name, help="sequence name, e.g. traj1-none-empty")
     p.add_argument("--out", required=True, help="output folder (mav0/ is created inside)")
@@ -131,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="visible WxH (640x480); thermal scales with it",
     )  # fmt: skip
     p.add_argument("--format", choices=SIMULATE_FORMATS, default="euroc",
-                   help="euroc (default), rosbag2 (sqlite3), mcap or rosbag1")
+                   help="euroc (default), rosbag2 (sqlite3), mcap, rosbag1 or kitti")
     p.add_argument("--no-cache", action="store_true", help="do not keep rendered frames cached")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=simulate)

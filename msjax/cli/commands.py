@@ -64,7 +64,7 @@ def simulate(args: argparse.Namespace) -> int:
     import tempfile
 
     from msjax import files
-    from msjax.data import euroc, synthetic
+    from msjax.data import euroc, kitti_writer, synthetic
 
     files.check_output_dir(args.out, command="simulate", overwrite=args.overwrite)
     with tempfile.TemporaryDirectory() as scratch:
@@ -84,6 +84,8 @@ def simulate(args: argparse.Namespace) -> int:
             with files.atomic_dir(args.out, command="simulate", overwrite=args.overwrite) as tmp:
                 if fmt == "euroc":
                     euroc.write_sequence(seq, tmp)
+                elif fmt == "kitti":  # the visible pair only: KITTI has no IMU or thermal band
+                    kitti_writer.write_odometry(seq, tmp)
                 else:
                     _write_bag(seq, tmp, fmt)
             base = os.path.join(args.out, "mav0" if fmt == "euroc" else "")
@@ -97,13 +99,18 @@ def simulate(args: argparse.Namespace) -> int:
     n_frames = len(next(iter(seq.cameras.values())).timestamps)
     imu = seq.imu.num_samples if seq.imu is not None else 0
     print(f"wrote {seq.name} (seed {args.seed}) to {base}")
-    print(f"  {n_frames} frames of {cams}; {imu} IMU samples; ground truth at the IMU rate")
+    if fmt == "kitti":
+        left, right = seq.stereo_pairs["visible"]
+        print(f"  {n_frames} frames of {left} (image_0) and {right} (image_1); calib.txt, "
+              "times.txt, poses.txt (left camera, KITTI's world); no IMU")  # fmt: skip
+    else:
+        print(f"  {n_frames} frames of {cams}; {imu} IMU samples; ground truth at the IMU rate")
     for modality, (t0, t1) in seq.metadata.get("interference", {}).items():  # type: ignore[attr-defined]
         print(f"  {modality} interference from {t0:.1f} s to {t1:.1f} s")
     return 0
 
 
-SIMULATE_FORMATS = ("euroc", "rosbag2", "mcap", "rosbag1")
+SIMULATE_FORMATS = ("euroc", "rosbag2", "mcap", "rosbag1", "kitti")
 
 
 def _write_bag(seq, folder: str | os.PathLike, fmt: str) -> None:

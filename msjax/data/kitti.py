@@ -7,6 +7,8 @@ The formats and layouts are described where they are read:
   quaternion <-> rotation-matrix conversions.
 - `msjax.data.kitti_calib`: calibration text files (`calib.txt`, `calib_cam_to_cam.txt`, ...).
 - `msjax.data.kitti_odometry`: odometry folders (`read_odometry`), VO-only (no IMU).
+- `msjax.data.kitti_writer`: a sequence's rectified stereo pair written as an odometry folder
+  (`write_odometry`).
 - `msjax.data.kitti_raw`: raw synced + rectified drives (`read_raw`), with the OXTS IMU and
   ground truth, and what a raw run needs.
 
@@ -14,7 +16,7 @@ This module re-exports their public names.
 
 Public names: `read_poses`, `write_poses`, `read_times`, `read_oxts_imu`, `read_gps`,
 `matrix_to_quaternion`, `quaternion_to_matrix`, `read_calib`, `read_odometry`, `read_stamps`,
-`read_raw`, `oxts_poses`, `OXTS_FIELDS`, `NOMINAL_RATE_HZ`.
+`read_raw`, `oxts_poses`, `OXTS_FIELDS`, `NOMINAL_RATE_HZ`, `write_odometry`.
 """
 
 from msjax.data.kitti_calib import read_calib
@@ -29,6 +31,7 @@ from msjax.data.kitti_poses import (
     write_poses,
 )
 from msjax.data.kitti_raw import OXTS_FIELDS, oxts_poses, read_raw, read_stamps
+from msjax.data.kitti_writer import write_odometry
 
 __all__ = [
     "NOMINAL_RATE_HZ",
@@ -44,5 +47,6 @@ __all__ = [
     "read_raw",
     "read_stamps",
     "read_times",
+    "write_odometry",
     "write_poses",
 ]

@@ -186,6 +186,47 @@ def test_simulate_writes_euroc_that_reads_back_identical(tmp_path, monkeypatch, 
         )
 
 
+def test_simulate_writes_kitti_that_reads_back(tmp_path, monkeypatch, capsys):
+    """`msjax simulate NAME --format kitti` -> `kitti.read_odometry`: the visible pair's frames
+    bit for bit, its times, intrinsics and baseline, and the left camera's ground truth."""
+    from msjax.data import kitti
+    from msjax.geometry import se3
+
+    monkeypatch.setenv("MSJAX_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "out"
+    argv = ["simulate", "traj1-none-empty", "--out", str(out), "--duration", "0.3",
+            "--resolution", f"{SMALL[0]}x{SMALL[1]}", "--format", "kitti", "--quiet"]  # fmt: skip
+    assert cli.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "visible_left (image_0) and visible_right (image_1)" in printed and "no IMU" in printed
+    back = kitti.read_odometry(out)
+    monkeypatch.setattr(render, "render_frame", _no_render)  # the reference comes from the cache
+    ref = synthetic.sequence("traj1-none-empty", duration=0.3, resolution=SMALL)
+    left, right = ref.cameras["visible_left"], ref.cameras["visible_right"]
+    for got, cam in ((back.cameras["cam0"], left), (back.cameras["cam1"], right)):
+        np.testing.assert_array_equal(got.timestamps, cam.timestamps)
+        assert [float(v) for v in got.camera] == [float(v) for v in cam.camera]
+        assert len(got.images) == len(cam.images) == 6
+        for i in range(6):
+            np.testing.assert_array_equal(got.images[i], cam.images[i])
+    offset = np.asarray(right.body_from_camera.translation - left.body_from_camera.translation)
+    assert back.metadata["baseline_m"] == pytest.approx(np.linalg.norm(offset), abs=1e-12)
+    # Frames lie on ground-truth samples (the IMU grid): the left camera's poses relative to
+    # frame 0's, by se3 from the body's.
+    gt = ref.groundtruth.trajectory
+    index = np.searchsorted(np.asarray(gt.timestamps), left.timestamps - 1e-9)
+    poses = [se3.compose(se3.Pose(quaternion.to_matrix(gt.quaternions[k]), gt.positions[k]),
+                         left.body_from_camera) for k in index]  # fmt: skip
+    for k, pose in enumerate(poses):
+        rel = se3.compose(se3.inverse(poses[0]), pose)
+        np.testing.assert_allclose(back.groundtruth.trajectory.positions[k], rel.translation,
+                                   atol=1e-12)  # fmt: skip
+        np.testing.assert_allclose(
+            quaternion.to_matrix(back.groundtruth.trajectory.quaternions[k]), rel.rotation,
+            atol=1e-12,
+        )
+
+
 def test_simulate_rejects_bad_arguments(tmp_path):
     for argv in (["simulate", "traj9-none-empty", "--out", str(tmp_path)],
                  ["simulate", "traj1-none-empty", "--out", str(tmp_path), "--duration", "-1"],
