@@ -17,8 +17,7 @@ import numpy as np
 
 from msjax.data._text import PathLike, format_float
 from msjax.data.kitti_poses import matrix_to_quaternion, quaternion_to_matrix, write_poses
-from msjax.data.sequence import CameraStream, Sequence, Trajectory
-from msjax.geometry import quaternion
+from msjax.data.sequence import CameraStream, Sequence, Trajectory, poses_at
 
 TOLERANCE = 1e-9
 """How close (m, rad, pixels, s) the two cameras must be to a rectified pair with shared times."""
@@ -49,28 +48,6 @@ def _rectified_baseline(left: CameraStream, right: CameraStream) -> float:
     if t_left.shape != t_right.shape or np.max(np.abs(t_left - t_right), initial=0) > TOLERANCE:
         raise ValueError(f"{who}: the two cameras' frames have different times")
     return float(offset[0])
-
-
-def _poses_at(seq: Sequence, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Body-to-world rotations (n, 3, 3) and positions (n, 3) at `times` (linear / slerp)."""
-    assert seq.groundtruth is not None
-    gt = seq.groundtruth.trajectory
-    t = np.asarray(gt.timestamps, np.float64)
-    p, q = np.asarray(gt.positions, np.float64), np.asarray(gt.quaternions, np.float64)
-    if times[0] < t[0] - TOLERANCE or times[-1] > t[-1] + TOLERANCE:
-        raise ValueError(f"ground truth covers {t[0]:.6f}..{t[-1]:.6f} s, the frames "
-                         f"{times[0]:.6f}..{times[-1]:.6f} s")  # fmt: skip
-    hi = np.clip(np.searchsorted(t, times), 1, len(t) - 1)
-    lo = hi - 1
-    frac = np.clip((times - t[lo]) / np.maximum(t[hi] - t[lo], 1e-12), 0.0, 1.0)
-    frac = np.where(np.abs(times - t[lo]) <= TOLERANCE, 0.0, frac)  # frames on samples: exact
-    frac = np.where(np.abs(times - t[hi]) <= TOLERANCE, 1.0, frac)
-    pos = p[lo] + frac[:, None] * (p[hi] - p[lo])
-    on_samples = (frac == 0.0) | (frac == 1.0)
-    quat = np.where((frac == 0.0)[:, None], q[lo], q[hi])
-    if not np.all(on_samples):
-        quat = np.where(on_samples[:, None], quat, np.asarray(quaternion.slerp(q[lo], q[hi], frac)))
-    return quaternion_to_matrix(quat), pos
 
 
 def write_odometry(sequence: Sequence, root: PathLike, *, pair: str = "visible") -> str:
@@ -117,7 +94,8 @@ def write_odometry(sequence: Sequence, root: PathLike, *, pair: str = "visible")
     with open(os.path.join(root, "times.txt"), "w", encoding="utf-8") as f:
         f.writelines(format_float(t) + "\n" for t in times)
     if sequence.groundtruth is not None:
-        r_wb, p_wb = _poses_at(sequence, times)
+        body, _, _ = poses_at(sequence.groundtruth.trajectory, times, tolerance=TOLERANCE)
+        r_wb, p_wb = quaternion_to_matrix(np.asarray(body.quaternions)), np.asarray(body.positions)
         r_bc = np.asarray(left.body_from_camera.rotation, np.float64)
         t_bc = np.asarray(left.body_from_camera.translation, np.float64)
         r_wc, p_wc = r_wb @ r_bc, p_wb + r_wb @ t_bc

@@ -17,7 +17,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from msjax.data.calibration import CameraCalibration, Frame, RigCalibration
 from msjax.errors import DataFormatError, InputError
-from msjax.geometry import se3
+from msjax.geometry import quaternion, se3
 from msjax.geometry.camera import PinholeCamera, StereoRig
 from msjax.kinematics import Trajectory
 
@@ -234,3 +234,36 @@ class Sequence:
         left, right = (self.cameras[c] for c in self.stereo_pairs[pair])
         right_from_left = se3.compose(se3.inverse(right.body_from_camera), left.body_from_camera)
         return StereoRig(left.camera, right.camera, right_from_left)
+
+
+def poses_at(
+    trajectory: Trajectory, times: np.ndarray, *, tolerance: float = 1e-6
+) -> tuple[Trajectory, np.ndarray, np.ndarray]:
+    """`trajectory`'s poses at `times`: positions linear and orientations slerped between the
+    samples around each time, a time within `tolerance` (s) of a sample taking it exactly.
+
+    Returns:
+        `(poses at times, lo, frac)`: per time the sample index below it and the fraction
+        toward the next, to interpolate other per-sample fields the same way.
+
+    Raises:
+        ValueError: times outside the trajectory's span (by more than `tolerance`).
+    """
+    t = np.asarray(trajectory.timestamps, np.float64)
+    p = np.asarray(trajectory.positions, np.float64)
+    q = np.asarray(trajectory.quaternions, np.float64)
+    times = np.asarray(times, np.float64)
+    if times[0] < t[0] - tolerance or times[-1] > t[-1] + tolerance:
+        raise ValueError(f"ground truth covers {t[0]:.6f}..{t[-1]:.6f} s, frames "
+                         f"{times[0]:.6f}..{times[-1]:.6f} s")  # fmt: skip
+    hi = np.clip(np.searchsorted(t, times), 1, len(t) - 1)
+    lo = hi - 1
+    frac = np.clip((times - t[lo]) / np.maximum(t[hi] - t[lo], 1e-12), 0.0, 1.0)
+    frac = np.where(np.abs(times - t[lo]) <= tolerance, 0.0, frac)
+    frac = np.where(np.abs(times - t[hi]) <= tolerance, 1.0, frac)
+    pos = p[lo] + frac[:, None] * (p[hi] - p[lo])
+    if np.all((frac == 0.0) | (frac == 1.0)):
+        quat = np.where((frac == 0.0)[:, None], q[lo], q[hi])
+    else:
+        quat = np.asarray(quaternion.slerp(q[lo], q[hi], frac))
+    return Trajectory(times, pos, quat), lo, frac

@@ -11,7 +11,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from msjax.data.sequence import Sequence, Trajectory
+from msjax.data.sequence import Sequence, Trajectory, poses_at
 from msjax.filters import state
 from msjax.geometry import quaternion, se3
 
@@ -46,33 +46,18 @@ def interpolate_groundtruth(seq: Sequence, times: np.ndarray):
     """Ground-truth poses (and velocity at times[0]) at `times`, slerp / linear in between."""
     if seq.groundtruth is None:
         raise ValueError(f"sequence {seq.name!r} has no ground truth")
-    gt = seq.groundtruth.trajectory
-    t = np.asarray(gt.timestamps, np.float64)
-    gt_p = np.asarray(gt.positions, np.float64)
-    gt_q = np.asarray(gt.quaternions, np.float64)
-    if times[0] < t[0] - TIME_TOLERANCE or times[-1] > t[-1] + TIME_TOLERANCE:
-        raise ValueError(
-            f"sequence {seq.name!r}: ground truth covers {t[0]:.6f}..{t[-1]:.6f} s, frames "
-            f"{times[0]:.6f}..{times[-1]:.6f} s"
-        )
-    hi = np.clip(np.searchsorted(t, times), 1, len(t) - 1)
-    lo = hi - 1
-    frac = np.clip((times - t[lo]) / np.maximum(t[hi] - t[lo], 1e-12), 0.0, 1.0)
-    # Frames on ground-truth samples (synthetic: the IMU grid) take them exactly.
-    frac = np.where(np.abs(times - t[lo]) <= TIME_TOLERANCE, 0.0, frac)
-    frac = np.where(np.abs(times - t[hi]) <= TIME_TOLERANCE, 1.0, frac)
-    pos = gt_p[lo] + frac[:, None] * (gt_p[hi] - gt_p[lo])
-    if np.all((frac == 0.0) | (frac == 1.0)):
-        quat = np.where((frac == 0.0)[:, None], gt_q[lo], gt_q[hi])
-    else:
-        quat = np.asarray(quaternion.slerp(gt_q[lo], gt_q[hi], frac))
+    try:
+        poses, lo, frac = poses_at(seq.groundtruth.trajectory, times, tolerance=TIME_TOLERANCE)
+    except ValueError as e:
+        raise ValueError(f"sequence {seq.name!r}: {e}") from None
+    hi = lo + 1
     vel = seq.groundtruth.velocities
     if vel is None:
         v0 = np.zeros(3)
     else:
         v = np.asarray(vel, np.float64)
         v0 = v[lo[0]] + frac[0] * (v[hi[0]] - v[lo[0]])
-    return Trajectory(np.asarray(times, np.float64), pos, quat), v0
+    return poses, v0
 
 
 def prepare(seq: Sequence, config_camera: str, frames: int | None = None) -> Frames:
