@@ -143,7 +143,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Runs INS alone, stereo VO alone and the error-state EKF (IMU + VO) for "
         "every camera configuration (visible, thermal, multispectral, fourway, union) on a "
         f"synthetic grid sequence (default {RUN_SEQUENCE}, {RUN_DURATION:g} s), an EuRoC "
-        "folder or a KITTI odometry folder (VO only: no IMU), prints ATE / RPE / drift per "
+        "folder, a KITTI odometry folder (VO only: no IMU) or a ROS bag with Kalibr files "
+        "(self-initialised, unscored), prints ATE / RPE / drift per "
         "method and configuration, and writes TUM trajectories, PNG plots and summary.json "
         "to --out.",
     )
@@ -157,6 +158,27 @@ def build_parser() -> argparse.ArgumentParser:
         "--kitti", default=None, metavar="DIR",
         help="run on this KITTI odometry folder instead (image_0/1 or image_l/r, calib.txt; "
         "optional times.txt and poses.txt): visible VO only",
+    )  # fmt: skip
+    source.add_argument(
+        "--bag", default=None, metavar="PATH",
+        help="run on this ROS bag instead (ROS 1 .bag, or a ROS 2 folder, sqlite3 or MCAP), "
+        "with --calib and --imu; no ground truth: the filter initialises itself, nothing is "
+        "scored",
+    )  # fmt: skip
+    p.add_argument(
+        "--calib", default=None, metavar="CAMCHAIN",
+        help="--bag's cameras: a Kalibr camchain-imucam.yaml (its rostopic fields name the "
+        "image topics)",
+    )  # fmt: skip
+    p.add_argument(
+        "--imu", default=None, metavar="IMU_YAML",
+        help="--bag's IMU: a Kalibr imu.yaml (noise densities for the filter; its rostopic "
+        "names the topic); without it and without imu=TOPIC the run is VO only",
+    )  # fmt: skip
+    p.add_argument(
+        "--topics", action="append", default=None, metavar="NAME=TOPIC",
+        help="--bag topics replacing the Kalibr files' (cam0=/left/image_raw,imu=/imu), "
+        "repeatable or comma-separated",
     )  # fmt: skip
     p.add_argument(
         "--config", action="append", default=None,

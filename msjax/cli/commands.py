@@ -209,9 +209,14 @@ def run(args: argparse.Namespace) -> int:
     for flag, folder in (("--euroc", args.euroc), ("--kitti", args.kitti)):
         if folder is not None and not os.path.isdir(folder):
             raise InputError(f"{flag} {folder}: not a folder")
+    bag = getattr(args, "bag", None)
+    for flag in ("--calib", "--imu", "--topics"):
+        if bag is None and getattr(args, flag[2:], None) is not None:
+            raise InputError(f"{flag} is for --bag runs; give --bag PATH or leave {flag} out")
     params = load_params(args.params)
     # Outputs are checked before the work: a long run never ends with an error about them.
-    inputs = [args.euroc, args.kitti, args.params]
+    inputs = [args.euroc, args.kitti, args.params, bag, getattr(args, "calib", None),
+              getattr(args, "imu", None)]  # fmt: skip
     files.check_output_dir(args.out, command="run", overwrite=args.overwrite, inputs=inputs)
     if args.json is not None:
         files.check_output_file(args.json, what="--json", overwrite=args.overwrite,
@@ -233,6 +238,11 @@ def run(args: argparse.Namespace) -> int:
                 raise InputError(f"--euroc {args.euroc}: {what}: {count}, at least 2 are needed")
     elif args.kitti is not None:
         seq = kitti.read_odometry(args.kitti)
+    elif bag is not None:
+        from msjax.cli import bag as bag_input
+
+        seq, bag_params = bag_input.read(args)
+        params = params if params is not None else bag_params
     else:
         duration = RUN_DURATION if args.duration is None else args.duration
         seq = synthetic.sequence(
@@ -249,7 +259,15 @@ def run(args: argparse.Namespace) -> int:
         seq, configs, frames=args.frames, seed=args.seed, progress=not args.quiet,
         model=args.model, workers=args.workers, params=params,
     )  # fmt: skip
-    print(_params_line(args.params, result.get("params"), seq))
+    if bag is not None:  # the bag's time policy and the IMU samples put at frame times
+        result["input"] = {"bag": seq.metadata.get("bag", {}),
+                           "imu_at_frames": seq.metadata.get("imu_at_frames")}  # fmt: skip
+        print(bag_input.describe(result["input"]))
+    if bag is not None and args.params is None and seq.imu is not None:
+        print(f"filter parameters: the IMU noise of {args.imu}, the initial uncertainty of a "
+              "self-initialised start")  # fmt: skip
+    else:
+        print(_params_line(args.params, result.get("params"), seq))
     print(report.format_table(result))
     with files.atomic_dir(args.out, command="run", overwrite=args.overwrite,
                           inputs=inputs) as tmp:  # fmt: skip

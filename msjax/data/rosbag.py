@@ -13,7 +13,8 @@ Images read: `sensor_msgs/Image` in `mono8`, `mono16`, `8UC1`, `16UC1`, `bgr8`, 
 another encoding, is refused with the topic named (`InputError`).
 
 Time policy (DESIGN.md §15: nothing silently lost; `Sequence.metadata["bag"]` holds the counts):
-- A message's time is its header stamp, not the time the bag recorded it.
+- A message's time is its header stamp, not the time the bag recorded it; a camera's stamps
+  are moved into the IMU's clock by `time_shift` (Kalibr's `timeshift_cam_imu`).
 - Each topic's messages are sorted by stamp; the messages that arrived out of order are counted
   (`out_of_order`). Of messages with equal stamps the first in the bag is kept and the others are
   dropped and counted (`duplicates`).
@@ -195,6 +196,7 @@ def read(
     imu_topic: str | None = "/imu0",
     name: str | None = None,
     sync_tolerance: float = 1e-3,
+    time_shift: Mapping[str, float] | None = None,
 ) -> Sequence:
     """Read the cameras and IMU of a bag into a `Sequence` (module note: the time policy).
 
@@ -205,6 +207,8 @@ def read(
         imu_topic: the `sensor_msgs/Imu` topic, or None for no IMU.
         name: the sequence's name (default the bag's file name).
         sync_tolerance: the largest stamp difference (s) between the cameras of one frame.
+        time_shift: seconds added to each named camera's stamps, into the IMU's clock
+            (Kalibr's `timeshift_cam_imu`: `t_imu = t_cam + shift`; `Camchain.timeshift`).
 
     Raises:
         InputError: an unreadable bag, a topic that is absent or of another type, a frame of
@@ -219,6 +223,7 @@ def read(
     if not camera_topics:
         raise InputError("camera_topics must name at least one camera")
     wanted = {topic: cam for cam, topic in camera_topics.items()}
+    shifts = {cam: float(v) for cam, v in (time_shift or {}).items()}
     frames: dict[str, list[tuple[float, np.ndarray]]] = {cam: [] for cam in camera_topics}
     samples: list[tuple[float, np.ndarray, np.ndarray]] = []
     try:
@@ -243,6 +248,7 @@ def read(
                 samples.append((t, np.array([w.x, w.y, w.z]), np.array([a.x, a.y, a.z])))
                 continue
             cam = wanted[conn.topic]
+            t += shifts.get(cam, 0.0)
             img = _image(msg, conn.msgtype, conn.topic)
             want = tuple(rig.cameras[cam].resolution)
             if (img.shape[1], img.shape[0]) != want:

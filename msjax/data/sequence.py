@@ -267,3 +267,64 @@ def poses_at(
     else:
         quat = np.asarray(quaternion.slerp(q[lo], q[hi], frac))
     return Trajectory(times, pos, quat), lo, frac
+
+
+def _subset(images: LazyImages, keep: np.ndarray) -> LazyImages:
+    """The frames `keep` of `images`, still loaded lazily."""
+
+    def load(i: int) -> np.ndarray:
+        return images[int(keep[i])]
+
+    return LazyImages(load, int(keep.size))
+
+
+def imu_at_frames(seq: Sequence, camera: str, *, tolerance: float = 1e-6) -> Sequence:
+    """`seq` with an IMU sample at every frame time of `camera`, as the filter needs
+    (`msjax.vio.frames.prepare`: frames lie on IMU samples).
+
+    A frame time within `tolerance` (s) of an IMU sample keeps that sample (a synthetic or a
+    hardware-synchronised recording is returned as it is). Elsewhere a sample is inserted,
+    its gyro and accelerometer linear between the two around it, as OpenVINS and VINS-Mono
+    interpolate the IMU at a camera time. Frames outside the IMU's time span are dropped, from
+    each camera (they have no IMU to propagate with). What was done is counted in
+    `metadata["imu_at_frames"]` (`{"inserted", "frames_dropped"}`, the latter over all cameras).
+
+    Raises:
+        ValueError: no IMU, an unknown camera, or no frame inside the IMU's span.
+    """
+    if seq.imu is None:
+        raise ValueError(f"sequence {seq.name!r} has no IMU")
+    if camera not in seq.cameras:
+        raise ValueError(f"sequence {seq.name!r} has no camera {camera!r}")
+    t = np.asarray(seq.imu.timestamps, np.float64)
+    frames = np.asarray(seq.cameras[camera].timestamps, np.float64)
+    inside = (frames >= t[0] - tolerance) & (frames <= t[-1] + tolerance)
+    if not inside.any():
+        raise ValueError(f"sequence {seq.name!r}: no frame of {camera} lies within the IMU's "
+                         f"{t[0]:.6f}..{t[-1]:.6f} s")  # fmt: skip
+    cameras, dropped = dict(seq.cameras), 0
+    for name, cam in seq.cameras.items():
+        own = np.asarray(cam.timestamps, np.float64)
+        keep = np.flatnonzero((own >= t[0] - tolerance) & (own <= t[-1] + tolerance))
+        if keep.size < own.size:
+            dropped += own.size - keep.size
+            cameras[name] = dataclasses.replace(
+                cam, timestamps=own[keep], images=_subset(cam.images, keep)
+            )
+    times = frames[inside]
+    j = np.clip(np.searchsorted(t, times), 0, t.size - 1)
+    near = np.minimum(np.abs(t[j] - times), np.abs(t[np.maximum(j - 1, 0)] - times))
+    new = np.unique(times[near > tolerance])
+    gyro, accel = np.asarray(seq.imu.gyro, np.float64), np.asarray(seq.imu.accel, np.float64)
+    if new.size:
+        hi = np.clip(np.searchsorted(t, new), 1, t.size - 1)
+        lo = hi - 1
+        w = ((new - t[lo]) / (t[hi] - t[lo]))[:, None]
+        at = np.concatenate([t, new])
+        order = np.argsort(at, kind="stable")
+        gyro = np.concatenate([gyro, gyro[lo] + w * (gyro[hi] - gyro[lo])])[order]
+        accel = np.concatenate([accel, accel[lo] + w * (accel[hi] - accel[lo])])[order]
+        t = at[order]
+    meta = {**seq.metadata, "imu_at_frames": {"inserted": int(new.size),
+                                              "frames_dropped": int(dropped)}}
+    return dataclasses.replace(seq, cameras=cameras, imu=ImuData(t, gyro, accel), metadata=meta)

@@ -100,6 +100,7 @@ def sequence(
     imu_rate: float = 200.0,
     motion_blur: int = 1,
     cache: bool = True,
+    static_start: float = 0.0,
 ) -> Sequence:
     """The synthetic sequence `name` (one of `GRID`), with lazily rendered images.
 
@@ -112,6 +113,9 @@ def sequence(
         imu_rate: IMU samples per second (MTi-G-710 noise, `msjax.filters.imu`).
         motion_blur: sub-frame renders averaged per image (1: off).
         cache: write/read rendered frames under `cache_root()`.
+        static_start: seconds the body stands still at the trajectory's start pose before it
+            eases into the motion (`trajectories.kinematics`; for tests of starting at rest;
+            the sequence's duration includes them).
 
     Returns:
         `Sequence` with cameras `CAMERAS`, IMU, exact ground truth of the IMU body at the IMU
@@ -121,12 +125,15 @@ def sequence(
     traj, cls, _ = parse_name(name)
     dur = trj.default_duration(traj) if duration is None else float(duration)
     res = DEFAULT_RESOLUTION if resolution is None else (int(resolution[0]), int(resolution[1]))
+    if not static_start >= 0:
+        raise ValueError(f"{name}: static_start must be >= 0 seconds, got {static_start}")
     if camera_rate <= 0 or imu_rate <= 0 or dur <= 0 or motion_blur < 1:
         raise ValueError(
             f"{name}: rates, duration and motion_blur must be positive, got camera_rate="
             f"{camera_rate}, imu_rate={imu_rate}, duration={dur}, motion_blur={motion_blur}"
         )
-    spec = Spec(name, int(seed), res, dur, float(camera_rate), float(imu_rate), motion_blur)
+    spec = Spec(name, int(seed), res, dur, float(camera_rate), float(imu_rate), motion_blur,
+                float(static_start))
     world = World(spec, cache)
     ts = world.frame_t
     cameras = {}
@@ -137,7 +144,7 @@ def sequence(
         )  # fmt: skip
     n_imu = int(round(dur * imu_rate)) + 1
     imu_ns = np.round(np.arange(n_imu) * (1e9 / imu_rate)).astype(np.int64)
-    kin = trj.kinematics(traj, imu_ns / 1e9)
+    kin = trj.kinematics(traj, imu_ns / 1e9, static_start=spec.static_start)
     rng = np.random.default_rng([spec.seed, 17])
     meas = imu_model.simulate_measurements(
         jax.random.fold_in(jax.random.key(spec.seed), 1 << 20), kin, imu_model.MTI_G_710,
@@ -165,6 +172,7 @@ def sequence(
         {
             "source": "msjax.data.synthetic",
             "seed": spec.seed,
+            "static_start": spec.static_start,
             "interference_class": cls,
             "interference": dict(world.windows),
             "interference_frames": frames,

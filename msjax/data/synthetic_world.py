@@ -100,6 +100,7 @@ class Spec:
     camera_rate: float
     imu_rate: float
     motion_blur: int
+    static_start: float = 0.0
 
 
 def _window(rng: np.random.Generator, duration: float) -> tuple[float, float]:
@@ -136,7 +137,7 @@ class World:
             raise ValueError(f"{spec.name}: duration {spec.duration} s gives fewer than 2 frames")
         self.frame_ns = np.round(np.arange(n) * (1e9 / spec.camera_rate)).astype(np.int64)
         self.frame_t = self.frame_ns / 1e9
-        kin = trj.kinematics(traj, self.frame_t)
+        kin = trj.kinematics(traj, self.frame_t, static_start=spec.static_start)
         self.body_poses = se3.Pose(quaternion.to_matrix(kin.quaternions), kin.positions)
         t_idx = int(traj[-1])
         self.windows: dict[str, tuple[float, float]] = {}
@@ -169,7 +170,10 @@ class World:
 
     def key(self) -> str:
         """Hash of everything the images depend on (the cache key)."""
-        blob = json.dumps([dataclasses.asdict(self.spec), CODE_VERSION], sort_keys=True)
+        fields = dataclasses.asdict(self.spec)
+        if not fields["static_start"]:  # the keys of sequences made before the option
+            del fields["static_start"]
+        blob = json.dumps([fields, CODE_VERSION], sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     def in_window(self, modality: str, t: float) -> bool:
@@ -209,7 +213,7 @@ class World:
         if n_sub > 1:
             dt_exp = 0.5 / self.spec.camera_rate  # shutter open half the frame period
             ts = self.frame_t[index] - dt_exp * np.linspace(0.0, 1.0, n_sub)
-            kin = trj.kinematics(self.traj, ts)
+            kin = trj.kinematics(self.traj, ts, static_start=self.spec.static_start)
             bodies = se3.Pose(quaternion.to_matrix(kin.quaternions), kin.positions)
         else:
             bodies = se3.Pose(self.body_poses.rotation[index][None],

@@ -101,12 +101,35 @@ def rotation(params: Float[ArrayLike, "4"], t: Float[ArrayLike, ""]) -> Float[Ar
     )
 
 
-def _state(params: Array, t: Array):
-    p = position(params, t)
-    v = jax.jacfwd(position, argnums=1)(params, t)
-    a = jax.jacfwd(jax.jacfwd(position, argnums=1), argnums=1)(params, t)
-    r = rotation(params, t)
-    r_dot = jax.jacfwd(rotation, argnums=1)(params, t)
+def warp(t: Float[ArrayLike, ""], rest: Float[ArrayLike, ""]) -> Float[Array, ""]:
+    """The trajectory's own time at time t after `rest` seconds at rest (`kinematics`'
+    `static_start`): 0 until `rest`, then an ease-in over `RAMP` seconds whose rate rises
+    from 0 to 1 with zero acceleration at both ends (`u³ - u⁴/2`), then `t - rest - RAMP/2`.
+    The identity for `rest = 0`."""
+    t = jnp.asarray(t)
+    rest = jnp.asarray(rest, t.dtype)
+    u = jnp.clip((t - rest) / RAMP, 0.0, 1.0)
+    ramp = RAMP * (u**3 - 0.5 * u**4)
+    warped = jnp.where(t - rest >= RAMP, t - rest - 0.5 * RAMP, ramp)
+    return jnp.where(rest > 0, warped, t)
+
+
+RAMP = 1.0
+"""Seconds over which a static start speeds up to the trajectory's own pace."""
+
+
+def _state(params: Array, t: Array, rest: Array):
+    def pos(s):
+        return position(params, warp(s, rest))
+
+    def rot(s):
+        return rotation(params, warp(s, rest))
+
+    p = pos(t)
+    v = jax.jacfwd(pos)(t)
+    a = jax.jacfwd(jax.jacfwd(pos))(t)
+    r = rot(t)
+    r_dot = jax.jacfwd(rot)(t)
     w_body = so3.vee(r.T @ r_dot)
     return p, r, v, a, w_body
 
@@ -115,22 +138,29 @@ _CHUNK = 4096  # samples per call: one compilation serves every sequence length
 
 
 @jax.jit
-def _states_chunk(params: Array, t: Array):
-    p, r, v, a, w = jax.vmap(_state, in_axes=(None, 0))(params, t)
+def _states_chunk(params: Array, t: Array, rest: Array):
+    p, r, v, a, w = jax.vmap(_state, in_axes=(None, 0, None))(params, t, rest)
     return p, quaternion.from_matrix(r), v, a, w
 
 
-def _states(params: Array, t: Array):
+def _states(params: Array, t: Array, rest: Array):
     n = t.shape[0]
     padded = jnp.pad(t, (0, (-n) % _CHUNK), mode="edge")
     parts = [
-        _states_chunk(params, padded[i : i + _CHUNK]) for i in range(0, padded.shape[0], _CHUNK)
+        _states_chunk(params, padded[i : i + _CHUNK], rest)
+        for i in range(0, padded.shape[0], _CHUNK)
     ]
     return tuple(jnp.concatenate([part[j] for part in parts])[:n] for j in range(5))
 
 
-def kinematics(name: str, timestamps: Float[ArrayLike, " n"]) -> Kinematics:
+def kinematics(
+    name: str, timestamps: Float[ArrayLike, " n"], *, static_start: float = 0.0
+) -> Kinematics:
     """Exact body kinematics of preset `name` ("traj1".."traj4") at `timestamps` (s, float64).
+
+    `static_start` (s, >= 0): the body first stands still at the preset's start pose for that
+    long, then eases into the preset's motion over `RAMP` seconds (`warp`; a test of starting
+    at rest). The preset's trajectories themselves are unchanged (`static_start=0`).
 
     Returns:
         `msjax.kinematics.Kinematics`: quaternions `q_wb`, positions, world velocities and
@@ -138,9 +168,11 @@ def kinematics(name: str, timestamps: Float[ArrayLike, " n"]) -> Kinematics:
         x64 is enabled (evaluate in float64: the IMU simulation differentiates nothing further,
         but ground truth should be exact).
     """
+    if not static_start >= 0.0:
+        raise ValueError(f"static_start must be >= 0 seconds, got {static_start}")
     t = jnp.asarray(np.asarray(timestamps, np.float64))
     params = _params(name).astype(t.dtype)
-    p, q, v, a, w = _states(params, t)
+    p, q, v, a, w = _states(params, t, jnp.asarray(static_start, t.dtype))
     return Kinematics(t, q, p, v, a, w)
 
 

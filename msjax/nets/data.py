@@ -103,6 +103,8 @@ def _build(name: str, seed: int, duration: float, resolution: tuple[int, int],
     accel = np.asarray(seq.imu.accel, np.float64)  # type: ignore[union-attr]
     rows = idx[:-1, None] + np.arange(m)[None, :]
     imu = np.concatenate([gyro[rows], accel[rows]], -1).astype(np.float32)
+    if fr.groundtruth is None:
+        raise ValueError(f"{name}: the training windows need ground truth")
     body = fr.groundtruth.poses()
     a = se3.Pose(body.rotation[:-1], body.translation[:-1])
     b = se3.Pose(body.rotation[1:], body.translation[1:])

@@ -22,6 +22,8 @@ import json
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
+
 from msjax.data.sequence import Trajectory
 from msjax.vio.pipeline import ABSENT_NO_IMU, ABSENT_NO_START, METHODS, UNSCORED
 
@@ -64,6 +66,10 @@ def summary(result: Mapping[str, Any]) -> dict[str, Any]:
         config: {m: {**e, "status": entry_status(m, e)} for m, e in by_method.items()}
         for config, by_method in result["results"].items()
     }
+    if result.get("init"):  # self-initialised starts (no ground truth)
+        out["init"] = result["init"]
+    if result.get("input"):  # what reading the input did (a bag's time policy)
+        out["input"] = result["input"]
     return out
 
 
@@ -139,7 +145,20 @@ def format_table(result: Mapping[str, Any]) -> str:
     if fps:
         table.append("VO frame pairs per second (front-end + back-end, compilation included): "
                      + ", ".join(fps))  # fmt: skip
+    for config, init in (result.get("init") or {}).items():
+        table.append(f"{config}: {_init_line(init)}")
     return "\n".join(table)
+
+
+def _init_line(init: Mapping[str, Any]) -> str:
+    """How a run without ground truth found its start (`msjax.vio.selfinit`)."""
+    if "error" in init:
+        return f"no start state: {init['error']}"
+    misfit = init.get("gravity_misfit")
+    check = "" if misfit is None else f", |g| misfit {misfit:.3f} m/s²"
+    speed = float(np.linalg.norm(init["velocity"]))
+    return (f"self-initialised ({init['method']}, {init['frames']} frames{check}): "
+            f"speed {speed:.2f} m/s")
 
 
 def write_outputs(result: Mapping[str, Any], out_dir, *, json_path=None):
@@ -147,7 +166,8 @@ def write_outputs(result: Mapping[str, Any], out_dir, *, json_path=None):
 
     Each file is written atomically (`msjax.files.atomic_path`); the folder as a whole is the
     caller's (`msjax run` fills a `msjax.files.atomic_dir`). Writes into `out_dir` (created):
-    `groundtruth.tum`, `ins.tum`, `<config>_vo.tum`,
+    `groundtruth.tum`, `ins.tum` (`<config>_ins.tum` of a self-initialised run, whose INS
+    starts per configuration), `<config>_vo.tum`,
     `<config>_ekf.tum` (`msjax.data.tum`), `<config>_top_view.png` (all methods vs ground
     truth), `<config>_errors.png` (per-axis position error against time), `top_view.png`
     (the EKF of every configuration), `PARAMS_FILE` (the filter's `VioParams`, when the run
@@ -186,7 +206,9 @@ def write_outputs(result: Mapping[str, Any], out_dir, *, json_path=None):
     reference = None if gt is None else "ground truth"
     ekfs, vos = {}, {}
     for config, trajs in result["trajectories"].items():
-        if "ins" in trajs and not any(p.endswith("ins.tum") for p in written):
+        if "ins" in trajs and config in (result.get("init") or {}):
+            tum_out(f"{config}_ins", trajs["ins"])  # each configuration's own start
+        elif "ins" in trajs and not any(p.endswith("ins.tum") for p in written):
             tum_out("ins", trajs["ins"])
         for method in ("vo", "ekf"):
             if method in trajs:

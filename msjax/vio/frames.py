@@ -3,7 +3,9 @@
 `prepare` takes a `Sequence` and its reference camera to `Frames`; the INS, the EKF
 (`msjax.vio.fusion`) and the scoring (`msjax.vio.scoring`) work on them. Frame timestamps must
 coincide with IMU timestamps (within `TIME_TOLERANCE`); the ground truth is interpolated at the
-frame times (linear / slerp, exact where they coincide).
+frame times (linear / slerp, exact where they coincide). Without ground truth `Frames.groundtruth`
+is None and the INS and EKF start from `Frames.start`, which the caller sets
+(`msjax.vio.selfinit`: the filter initialises itself).
 """
 
 from typing import NamedTuple
@@ -25,21 +27,24 @@ class Frames(NamedTuple):
     Attributes:
         times: (N,) frame timestamps (s).
         imu_index: (N,) index of each frame's IMU sample in `sequence.imu`.
-        groundtruth: body ground truth at the frame times (N poses).
+        groundtruth: body ground truth at the frame times (N poses), or None.
         velocity0: (3,) ground-truth world velocity at frame 0 (m/s; zeros if unknown).
         imu_times: (n + 1,) IMU timestamps from frame 0 to the last frame.
         gyro: (n + 1, 3) rad/s; accel: (n + 1, 3) m/s² (the last sample is not integrated).
         source: `sequence.metadata["source"]`.
+        start: the state the INS and EKF start from at frame 0; None: the ground truth's
+            (`initial_nominal`).
     """
 
     times: np.ndarray
     imu_index: np.ndarray
-    groundtruth: Trajectory
+    groundtruth: Trajectory | None
     velocity0: np.ndarray
     imu_times: np.ndarray
     gyro: np.ndarray
     accel: np.ndarray
     source: str
+    start: state.NominalState | None = None
 
 
 def interpolate_groundtruth(seq: Sequence, times: np.ndarray):
@@ -64,13 +69,13 @@ def prepare(seq: Sequence, config_camera: str, frames: int | None = None) -> Fra
     """The frame times of camera `config_camera`, their IMU indices, the IMU slice and the GT.
 
     Args:
-        seq: a sequence with IMU and ground truth (`run_sequence` runs without them through
-            `frame_times`).
+        seq: a sequence with an IMU (`run_sequence` runs without one through `frame_times`);
+            without ground truth `groundtruth` is None and the caller sets `start`.
         config_camera: the camera whose timestamps are the frames (the reference camera).
         frames: use the first `frames` frames (>= 2); None: all.
 
     Raises:
-        ValueError: no IMU / ground truth, too few frames, or a frame whose timestamp is no IMU
+        ValueError: no IMU, too few frames, or a frame whose timestamp is no IMU
             timestamp (naming the frame).
     """
     if seq.imu is None:
@@ -89,7 +94,7 @@ def prepare(seq: Sequence, config_camera: str, frames: int | None = None) -> Fra
         )
     if np.any(np.diff(idx) <= 0):
         raise ValueError(f"sequence {seq.name!r}: two frames map to the same IMU sample")
-    gt, v0 = interpolate_groundtruth(seq, times)
+    gt, v0 = (None, np.zeros(3)) if seq.groundtruth is None else interpolate_groundtruth(seq, times)
     i0, i1 = int(idx[0]), int(idx[-1])
     return Frames(
         times, idx, gt, v0, t_imu[i0 : i1 + 1], np.asarray(seq.imu.gyro, np.float64)[i0 : i1 + 1],
@@ -115,7 +120,17 @@ def frame_times(seq: Sequence, config_camera: str, frames: int | None = None) ->
 
 
 def initial_nominal(fr: Frames) -> state.NominalState:
-    """The ground-truth state of frame 0 with zero biases (the INS and EKF start)."""
+    """The INS and EKF start: `fr.start`, else the ground-truth state of frame 0 with zero
+    biases.
+
+    Raises:
+        ValueError: neither is there.
+    """
+    if fr.start is not None:
+        return fr.start
+    if fr.groundtruth is None:
+        raise ValueError("frames without ground truth need a start state (Frames.start; "
+                         "msjax.vio.selfinit)")  # fmt: skip
     return state.make_state(
         np.asarray(fr.groundtruth.positions)[0],
         np.asarray(fr.groundtruth.quaternions)[0],

@@ -19,9 +19,10 @@ from msjax.data.sequence import Trajectory
 from msjax.filters import eskf, ins, measurements
 from msjax.filters import inputs as inputs_module
 from msjax.filters.gate import chi2_ppf
+from msjax.geometry import quaternion, se3
 from msjax.vio import graph, noise
 from msjax.vio import params as vio_params
-from msjax.vio.frames import Frames, initial_nominal, start_pose
+from msjax.vio.frames import Frames, initial_nominal
 from msjax.vio.params import MODALITIES, VioParams
 from msjax.vio.visual import VisualMeasurements, chain_with_covariance, fill_constant_velocity
 
@@ -234,7 +235,8 @@ def _absolute(fr: Frames, slots, steps, params: VioParams):
     z = np.zeros((rows, SLOTS, 6))
     z_cov = np.broadcast_to(np.eye(6), (rows, SLOTS, 6, 6)).copy()
     mask = np.zeros((rows, SLOTS), bool)
-    start = start_pose(fr.groundtruth)
+    x0 = initial_nominal(fr)
+    start = se3.Pose(quaternion.to_matrix(x0.quaternion), x0.position)
     for j, vm in enumerate(slots):
         filled = fill_constant_velocity(vm.z, vm.ok)
         grown = np.array(vm.z_cov)

@@ -40,11 +40,17 @@ IMU and ground truth are optional (DESIGN.md §9), and what is absent says why i
 - no IMU (a KITTI odometry folder): the frames are the reference camera's timestamps; only the
   VO runs; the INS and EKF entries are `{"status": ABSENT_NO_IMU, "ate": None, ...}` and they
   have no trajectory.
-- no ground truth: the VO starts at the identity (the world is the body at frame 0); the INS and
-  EKF, which need a start state (velocity, attitude to gravity) that msjax cannot yet find by
-  itself, are `ABSENT_NO_START`; the VO trajectory is computed and its entry has the status
-  `UNSCORED` with every metric None. `UNSCORED` is an estimate, not a failure
-  (`msjax.studies.report.any_measured` counts it).
+- no ground truth, no IMU: the VO starts at the identity (the world is the body at frame 0);
+  its entry has the status `UNSCORED` with every metric None. `UNSCORED` is an estimate, not a
+  failure (`msjax.studies.report.any_measured` counts it).
+- no ground truth, with an IMU: the filter initialises itself per configuration
+  (`msjax.vio.selfinit`: at rest from the IMU, moving from the first VO motions and gravity),
+  in a world whose origin is the body at frame 0, z up, yaw the VO's. The INS, VO and EKF all
+  start there (the VO chained from the identity, turned to gravity), so the three are
+  comparable; all are `UNSCORED`, and the result's `init[config]` says how the start was found.
+  Without `params` the IMU preset of the source (if any) runs with `selfinit.INITIAL_SIGMA`.
+  A start that cannot be found (a moving start with no motion to align with) leaves the INS and
+  EKF `ABSENT_NO_START`, the reason in `init`.
 With both present the run is exactly the one described above.
 
 Metrics (`msjax.eval.metrics`): ATE after SE(3) Umeyama alignment (evo's `evo_ape -a`, metres),
@@ -60,6 +66,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
+import jax.numpy as jnp
 import numpy as np
 
 from msjax.data.sequence import Sequence, Trajectory
@@ -68,6 +75,7 @@ from msjax.filters.gate import chi2_ppf
 from msjax.geometry import quaternion, se3
 from msjax.vio import configs as camera_configs
 from msjax.vio import params as vio_params
+from msjax.vio import selfinit
 from msjax.vio.configs import CameraConfig
 from msjax.vio.frames import (
     TIME_TOLERANCE,
@@ -181,6 +189,17 @@ def _vo_counts(slots: list[VisualMeasurements]) -> dict[str, Any]:
     return {"slots": out}  # fmt: skip
 
 
+def _self_initialized(fr: Frames, vo_poses: se3.Pose, motions) -> tuple[Frames | None, Any, dict]:
+    """The frames with the self-initialised start, the VO turned into its world, and what the
+    initialisation did (JSON-able); `(None, vo_poses, {"error": ...})` when it fails."""
+    try:
+        found = selfinit.self_initialize(fr, vo_poses)
+    except InputError as e:
+        return None, vo_poses, {"error": " ".join(str(e).split())}
+    turned = compose_trajectory(se3.Pose(jnp.asarray(found.world_from_vo), jnp.zeros(3)), motions)
+    return fr._replace(start=found.nominal), turned, found.as_dict()
+
+
 def run_sequence(
     seq: Sequence,
     configs: Iterable[str | CameraConfig] = CONFIGS,
@@ -221,10 +240,12 @@ def run_sequence(
         "rpe", "drift_percent", "status", ...}}}, "trajectories": {config: {method:
         Trajectory}} (only the methods that ran), "groundtruth": Trajectory or None, "timing":
         {config: {"frontend_s", "backend_s", "measure_wall_s", "vo_chain_s", "ekf_s",
-        "frames_per_second"}}, "input_errors": {config: message}}`; the first four keys are
-        JSON-able. `frames_per_second` is the VO's frame pairs per second of front-end +
-        back-end time (both modalities' for "union"; None with `measure`); it includes the
-        back-end's compilation on its first call in a process (the msjax compile cache makes a
+        "frames_per_second"}}, "input_errors": {config: message}, "init": {config:
+        `selfinit.SelfInit.as_dict()` or {"error"}} (without ground truth, with an IMU)}`; the
+        first four keys and "init" are JSON-able. `frames_per_second` is the VO's frame pairs
+        per second of front-end + back-end time (both modalities' for "union"; None with
+        `measure`); it includes the back-end's compilation on its first call in a process
+        (the msjax compile cache makes a
         second `msjax run` compile little). A configuration that raises is
         recorded as `"status": "failed: <message>"` for VO and EKF (INS does not depend on it)
         and the others go on; when what it raised is an `InputError` (bad input, e.g. an image
@@ -236,26 +257,24 @@ def run_sequence(
     source = str(seq.metadata.get("source", ""))
     fe_options = FRONTEND_OPTIONS.get(source) if frontend_options is None else frontend_options
     be_options = VO_OPTIONS.get(source) if vo_options is None else vo_options
-    absent = (
-        ABSENT_NO_IMU if seq.imu is None
-        else ABSENT_NO_START if seq.groundtruth is None else None
-    )  # fmt: skip
     fr: Frames | None = None
     ins_traj: Trajectory | None = None
     groundtruth: Trajectory | None
-    if absent is None:
+    ins_entry = absent_entry(ABSENT_NO_IMU)
+    if seq.imu is not None:
         fr = prepare(seq, reference, frames)
         times, groundtruth = fr.times, fr.groundtruth
-        ins_traj = integrate_ins(fr)
-        ins_entry = evaluate(fr.groundtruth, ins_traj)
-        start = start_pose(fr.groundtruth)
-    else:  # VO only: the frames are the reference camera's times; no GT: start at identity
+        if groundtruth is not None:
+            ins_traj = integrate_ins(fr)
+            ins_entry = evaluate(groundtruth, ins_traj)
+    else:  # VO only: the frames are the reference camera's times
         times = frame_times(seq, reference, frames)
         groundtruth = (
             None if seq.groundtruth is None else interpolate_groundtruth(seq, times)[0]
         )  # fmt: skip
-        ins_entry = absent_entry(absent)
-        start = se3.identity() if groundtruth is None else start_pose(groundtruth)
+    # Without ground truth the chains start at the identity (turned to gravity by the
+    # self-initialisation where there is an IMU).
+    start = se3.identity() if groundtruth is None else start_pose(groundtruth)
     n = len(times)
     if params is not None and not isinstance(params, VioParams):
         raise TypeError(f"params must be a msjax.vio.params.VioParams, got {type(params).__name__}")
@@ -263,6 +282,8 @@ def run_sequence(
         # The defaults, needed where the filter runs (an IMU); a source without a preset stops
         # here with what to pass, before any work (not per configuration, deep inside).
         params = vio_params.for_sequence(seq)
+        if groundtruth is None:
+            params = params.replace(initial_sigma=selfinit.INITIAL_SIGMA)
     gate_p = vio_params.GATE_PROBABILITY if params is None else params.gate_probability
     gate = float(chi2_ppf(gate_p, 6.0))
     cache: dict[str, VisualMeasurements] = {}
@@ -283,6 +304,7 @@ def run_sequence(
     trajectories: dict[str, dict[str, Trajectory]] = {}
     timing: dict[str, dict[str, float | None]] = {}
     input_errors: dict[str, str] = {}
+    inits: dict[str, dict] = {}
     for cfg in chosen:
         config = cfg.name
         trajectories[config] = {} if ins_traj is None else {"ins": ins_traj}
@@ -295,30 +317,41 @@ def run_sequence(
                      for m in names]  # fmt: skip
             t1 = time.perf_counter()
             z_vo, ok_vo = fuse_vo(slots, gate)
-            vo_poses = compose_trajectory(start, fill_constant_velocity(z_vo, ok_vo))
+            motions = fill_constant_velocity(z_vo, ok_vo)
+            vo_poses = compose_trajectory(start, motions)
+            run_frames, config_ins, init = fr, ins_entry, None
+            if fr is not None and groundtruth is None:
+                run_frames, vo_poses, init = _self_initialized(fr, vo_poses, motions)
+                if run_frames is not None:
+                    ins = integrate_ins(run_frames)
+                    trajectories[config]["ins"] = ins
+                    config_ins = score(None, ins)
+                else:
+                    config_ins = absent_entry(ABSENT_NO_START)
             vo_traj = Trajectory(
                 times,
                 np.asarray(vo_poses.translation),
                 np.asarray(quaternion.from_matrix(vo_poses.rotation)),
             )
             t2 = time.perf_counter()
-            if fr is not None:
+            trajectories[config]["vo"] = vo_traj
+            if run_frames is not None:
                 # The EKF takes the back-end's measurements and applies the noise model itself
                 # (`graph.fuse`, the filter half of `graph.estimate`).
-                filt = run_filter(fr, [base(m) for m in names], model=model, params=params,
-                                  modalities=names)  # fmt: skip
-                trajectories[config].update(vo=vo_traj, ekf=filt.trajectory)
-                ekf_entry = {**evaluate(fr.groundtruth, filt.trajectory), "counts": filt.counts}
+                filt = run_filter(run_frames, [base(m) for m in names], model=model,
+                                  params=params, modalities=names)  # fmt: skip
+                trajectories[config]["ekf"] = filt.trajectory
+                ekf_entry = {**score(groundtruth, filt.trajectory), "counts": filt.counts}
             else:
-                assert absent is not None
-                trajectories[config].update(vo=vo_traj)
-                ekf_entry = absent_entry(absent)
+                ekf_entry = absent_entry(ABSENT_NO_IMU if fr is None else ABSENT_NO_START)
             t3 = time.perf_counter()
             results[config] = {
-                "ins": ins_entry,
+                "ins": config_ins,
                 "vo": {**score(groundtruth, vo_traj), "counts": _vo_counts(slots)},
                 "ekf": ekf_entry,
             }
+            if init is not None:
+                inits[config] = init
             timing[config] = {
                 "frontend_s": sum(s.timing.get("frontend_s", 0.0) for s in slots),
                 "backend_s": sum(s.timing.get("backend_s", 0.0) for s in slots),
@@ -341,4 +374,5 @@ def run_sequence(
         "params": params,
         "timing": timing,
         "input_errors": input_errors,
+        "init": inits,
     }

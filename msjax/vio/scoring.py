@@ -17,9 +17,10 @@ from msjax.eval import metrics
 ABSENT_NO_IMU = "absent: no IMU"
 """Status of the INS and EKF entries of a sequence without IMU (a VO-only run)."""
 
-ABSENT_NO_START = "absent: no ground truth to start the INS from"
-"""Status of the INS and EKF entries of a sequence with IMU but no ground truth: their start
-state (velocity, attitude to gravity) would come from it; msjax has no initialiser yet."""
+ABSENT_NO_START = "absent: the filter could not initialise itself"
+"""Status of the INS and EKF entries of a sequence with IMU but no ground truth whose
+self-initialisation (`msjax.vio.selfinit`) failed, e.g. a moving start with no motion to
+align with; the pipeline result's `init[config]["error"]` says why."""
 
 UNSCORED = "unscored: no ground truth"
 """Status of an estimate (VO) of a sequence without ground truth: computed, metrics None."""

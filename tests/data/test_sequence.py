@@ -226,3 +226,42 @@ def test_sequence_stereo_pairs_and_rig_extrinsics():
         Sequence("s", {"L": left, "R": right}, stereo_pairs={"thermal": ("L", "R2")})
     with pytest.raises(KeyError):
         seq.stereo_rig("visible")
+
+
+def test_imu_at_frames_inserts_interpolated_samples_and_drops_frames_outside():
+    # Frames off the IMU grid get a sample linear between the two around them; a frame on a
+    # sample (to 1e-6 s) keeps it; frames before the first / after the last sample are dropped
+    # from every camera, and the counts say so.
+    from msjax.data.sequence import imu_at_frames
+
+    t_imu = np.arange(11) * 0.1  # 0.0 .. 1.0 s
+    gyro = np.stack([t_imu, 2 * t_imu, np.ones(11)], axis=1)
+    accel = np.stack([np.zeros(11), -t_imu, 9.81 + t_imu], axis=1)
+    frames = [-0.05, 0.2 + 1e-7, 0.25, 0.73, 1.2]
+    cams = {}
+    for n in ("cam0", "cam1"):  # frame k's image is all k, to see which frames are kept
+        c = _camera(n, frames)
+        cams[n] = CameraStream(n, c.modality, c.camera, c.resolution, c.body_from_camera,
+                               c.timestamps, LazyImages(lambda i: np.full((2, 2), i, np.uint8),
+                                                        len(frames)))  # fmt: skip
+    seq = Sequence("s", cams, ImuData(t_imu, gyro, accel))
+    out = imu_at_frames(seq, "cam0")
+    assert out.metadata["imu_at_frames"] == {"inserted": 2, "frames_dropped": 4}
+    for cam in out.cameras.values():
+        np.testing.assert_array_equal(cam.timestamps, frames[1:4])
+        assert len(cam.images) == 3
+        assert [int(cam.images[i][0, 0]) for i in range(3)] == [1, 2, 3]
+    t = np.asarray(out.imu.timestamps)
+    assert t.size == 13 and np.all(np.diff(t) > 0)
+    for time in (0.25, 0.73):  # the linear function of t, exactly interpolated
+        k = int(np.flatnonzero(t == time)[0])
+        np.testing.assert_allclose(out.imu.gyro[k], [time, 2 * time, 1.0], atol=1e-12)
+        np.testing.assert_allclose(out.imu.accel[k], [0.0, -time, 9.81 + time], atol=1e-12)
+    np.testing.assert_array_equal(np.delete(t, [3, 9]), t_imu)  # the originals kept as they were
+    on_grid = imu_at_frames(Sequence("s", {"cam0": _camera("cam0", [0.1, 0.5])},
+                                     ImuData(t_imu, gyro, accel)), "cam0")  # fmt: skip
+    assert on_grid.metadata["imu_at_frames"] == {"inserted": 0, "frames_dropped": 0}
+    np.testing.assert_array_equal(on_grid.imu.gyro, gyro)
+    with pytest.raises(ValueError, match="no frame of cam0 lies within"):
+        imu_at_frames(Sequence("s", {"cam0": _camera("cam0", [2.0, 3.0])},
+                               ImuData(t_imu, gyro, accel)), "cam0")  # fmt: skip

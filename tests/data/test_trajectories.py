@@ -119,3 +119,31 @@ def test_unknown_preset_is_refused():
         trajectories.kinematics("traj5", np.zeros(1))
     with pytest.raises(ValueError, match="unknown trajectory preset 'loop'"):
         trajectories.default_duration("loop")
+
+
+def test_static_start_stands_still_then_eases_into_the_preset():
+    # Issue 18 item 1: a static start for tests of the self-initialisation. At rest the body
+    # holds the preset's t = 0 pose with zero velocity, acceleration and rate; after the ramp it
+    # is the preset RAMP/2 s later; central differences hold across the ramp (no jump), and
+    # static_start = 0 gives the preset bit for bit.
+    rest, ramp = 1.0, trajectories.RAMP
+    t = np.array([0.0, 0.5, 0.99, rest + 0.3 * ramp, rest + 0.8 * ramp, rest + ramp + 0.7])
+    k = trajectories.kinematics("traj2", _stencil(t), static_start=rest)
+    p, v, a, w = (_by_offset(x) for x in (k.positions, k.velocities, k.accelerations,
+                                          k.angular_velocities))  # fmt: skip
+    start = trajectories.kinematics("traj2", np.zeros(1))
+    np.testing.assert_array_equal(p[1][:3], np.broadcast_to(start.positions, (3, 3)))
+    for x in (v[1][:3], a[1][:3], w[1][:3]):
+        np.testing.assert_array_equal(x, 0.0)
+    np.testing.assert_allclose((p[2] - p[0]) / (2 * H), v[1], atol=1e-7)
+    np.testing.assert_allclose((v[2] - v[0]) / (2 * H), a[1], atol=1e-6)
+    assert 0.0 < np.linalg.norm(v[1][3]) < np.linalg.norm(v[1][4])  # speeding up on the ramp
+    late = trajectories.kinematics("traj2", np.array([t[-1] - rest - 0.5 * ramp]))
+    np.testing.assert_allclose(p[1][-1], np.asarray(late.positions)[0], atol=1e-12)
+    np.testing.assert_allclose(v[1][-1], np.asarray(late.velocities)[0], atol=1e-12)
+    plain = trajectories.kinematics("traj2", t)
+    same = trajectories.kinematics("traj2", t, static_start=0.0)
+    for x, y in zip(plain, same, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    with pytest.raises(ValueError, match="static_start"):
+        trajectories.kinematics("traj2", t, static_start=-1.0)

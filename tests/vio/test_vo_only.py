@@ -106,12 +106,3 @@ def test_no_groundtruth_starts_at_the_identity_and_is_unscored(sequence, truth, 
     none = _run(seq, motions, ok=np.zeros(FRAMES - 1, bool))
     assert report.entry_status("vo", none["results"]["visible"]["vo"]) == report.NO_MEASUREMENTS
     assert not report.any_measured(none)
-
-
-def test_imu_without_groundtruth_has_no_ins_start(sequence, truth):
-    _, motions = truth
-    out = _run(dataclasses.replace(sequence, groundtruth=None), motions)
-    res = out["results"]["visible"]
-    assert res["ins"]["status"] == res["ekf"]["status"] == pl.ABSENT_NO_START
-    assert res["vo"]["status"] == pl.UNSCORED
-    assert set(out["trajectories"]["visible"]) == {"vo"}
