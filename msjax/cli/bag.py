@@ -3,15 +3,17 @@
 The bag's cameras come from the Kalibr camchain (intrinsics, distortion, `T_cam_imu`, the
 cameras' `rostopic` and `timeshift_cam_imu`), the IMU's topic and noise from the Kalibr IMU file
 (`data.kalibr`). `--topics cam0=/left,imu=/imu` replaces the files' topics, for a bag recorded
-under other names. Without an IMU topic (no `--imu`, no `imu=`) the run is VO only. The filter's
-parameters are `--params FILE`, else the IMU file's noise densities with the initial
-uncertainty of a self-initialised start (`vio.selfinit.INITIAL_SIGMA`). A bag has no ground
-truth: the filter initialises itself and nothing is scored (`msjax eval` scores the written
+under other names. A camchain camera whose file topic the bag lacks is left out with a line
+saying so (a camchain of four cameras, a bag of two). Without an IMU topic (no `--imu`, no
+`imu=`) the run is VO only. The filter's parameters are `--params FILE`, else the IMU file's
+noise densities with the initial uncertainty of a self-initialised start
+(`vio.selfinit.INITIAL_SIGMA`). A bag has no ground truth: the filter initialises itself and
+nothing is scored (`msjax eval` scores the written
 trajectories afterwards against a reference).
 
 Frames that do not lie on IMU samples get an interpolated IMU sample at their time
-(`data.sequence.imu_at_frames`); the counts are in the summary's `bag` entry with the bag's
-own time-policy counts (`data.rosbag`).
+(`data.sequence.imu_at_frames`); the counts are printed and in the summary's `input` entry,
+with the bag's own time-policy counts per topic (`data.rosbag`).
 """
 
 import argparse
@@ -61,6 +63,14 @@ def read(args: argparse.Namespace) -> tuple[Any, Any]:
                          f"its cameras: {', '.join(chain.rig.cameras)} (and imu)")  # fmt: skip
     cameras = {cam: overrides.get(cam, topic) for cam, topic in chain.rostopic.items()}
     imu_topic = overrides.get("imu", None if imu_file is None else imu_file.rostopic)
+    # A camera of the camchain whose topic (from the file, not named by --topics) the bag does
+    # not hold is left out, and said so; one named by --topics must be there.
+    present = rosbag.topics(args.bag)
+    absent = {c: t for c, t in cameras.items() if t not in present and c not in overrides}
+    if absent and len(absent) < len(cameras):
+        left_out = ", ".join(f"{c} ({t})" for c, t in absent.items())
+        print(f"cameras of {args.calib} without their topic in the bag (left out): {left_out}")
+        cameras = {c: t for c, t in cameras.items() if c not in absent}
     seq = rosbag.read(args.bag, chain.rig, camera_topics=cameras, imu_topic=imu_topic,
                       time_shift=chain.timeshift)  # fmt: skip
     params = None
@@ -81,9 +91,11 @@ def describe(report: dict[str, Any]) -> str:
     """One line per topic of what reading the bag did (`data.rosbag`'s time policy)."""
     lines = []
     for topic, r in report["bag"].items():
-        lines.append(f"bag {topic}: {r['messages']} messages, {r['out_of_order']} out of order "
-                     f"(sorted), {r['duplicates']} duplicate stamps (dropped), "
-                     f"{r['unmatched']} without a frame of every camera (dropped)")  # fmt: skip
+        line = (f"bag {topic}: {r['messages']} messages, {r['out_of_order']} out of order "
+                f"(sorted), {r['duplicates']} duplicate stamps (dropped)")  # fmt: skip
+        if topic != report.get("imu_topic"):
+            line += f", {r['unmatched']} without a frame of every camera (dropped)"
+        lines.append(line)
     at = report.get("imu_at_frames")
     if at:
         lines.append(f"IMU samples interpolated at frame times: {at['inserted']}; frames outside "

@@ -261,6 +261,7 @@ def run(args: argparse.Namespace) -> int:
     )  # fmt: skip
     if bag is not None:  # the bag's time policy and the IMU samples put at frame times
         result["input"] = {"bag": seq.metadata.get("bag", {}),
+                           "imu_topic": seq.metadata.get("imu_topic"),
                            "imu_at_frames": seq.metadata.get("imu_at_frames")}  # fmt: skip
         print(bag_input.describe(result["input"]))
     if bag is not None and args.params is None and seq.imu is not None:

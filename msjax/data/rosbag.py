@@ -188,6 +188,21 @@ def _sorted(stamps: list[float]) -> tuple[np.ndarray, TopicReport]:
     return order[keep], TopicReport(int(t.size), out_of_order, int(np.sum(~keep)))
 
 
+def topics(path: str | os.PathLike) -> dict[str, str]:
+    """The topics of a bag and their message types (e.g. `sensor_msgs/msg/Image`).
+
+    Raises:
+        InputError: not a readable bag.
+    """
+    from rosbags.highlevel import AnyReader
+
+    try:
+        with AnyReader([pathlib.Path(path)], default_typestore=_typestore(False)) as reader:
+            return {c.topic: c.msgtype for c in reader.connections}
+    except Exception as e:  # rosbags raises its own error types per format
+        raise InputError(f"{path}: not a readable ROS bag ({e})") from None
+
+
 def read(
     path: str | os.PathLike,
     rig: RigCalibration,
@@ -301,5 +316,5 @@ def read(
                            np.stack([samples[i][2] for i in order]))  # fmt: skip
     pairs = {k: v for k, v in rig.stereo_pairs.items() if v[0] in cameras and v[1] in cameras}
     meta = {"source": "rosbag", "bag": {k: dataclasses.asdict(v) for k, v in report.items()},
-            "path": str(path)}  # fmt: skip
+            "path": str(path), "imu_topic": imu_topic}  # fmt: skip
     return Sequence(name or path.stem, cameras, imu_data, None, pairs, meta)
