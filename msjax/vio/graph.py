@@ -491,8 +491,7 @@ def prepare_batch(
         ))  # fmt: skip
     local = fr.imu_index - fr.imu_index[0]
     inputs_module.check_timestamps(fr.imu_times)
-    gt = fr.groundtruth
-    assert gt is not None  # checked above
+    assert (gt := fr.groundtruth) is not None  # checked above
     return VioBatch(
         jnp.asarray(np.diff(fr.imu_times)), jnp.asarray(fr.gyro[:-1]),
         jnp.asarray(fr.accel[:-1]), jnp.asarray(local[1:] - 1), tuple(slots),

@@ -133,7 +133,7 @@ def test_summary_json_is_marked_strict_json(monkeypatch):
 TABLE = """\
 seq (seed 3, 12 frames)
 config   method  ATE rmse (m)  RPE (m/frame)  RPE (deg/frame)  drift %  VO used  status
--------  ------  ------------  -------------  ---------------  -------  -------  ---------------------------------------------
+-------  ------  ------------  -------------  ---------------  -------  -------  ----------------------------------------------
 visible  ins           1.2346        0.01000           0.5000     3.25        -  ok
 visible  vo            0.5000        0.00200           0.1000     1.50  7/9+0/9  ok
 visible  ekf           0.2500        0.00150           0.0500     0.75  7/9+0/9  ok
@@ -142,13 +142,13 @@ thermal  vo                 -              -                -        -        - 
 thermal  ekf                -              -                -        -        -  failed: ValueError: boom
 union    ins                -              -                -        -        -  absent: no IMU
 union    vo                 -              -                -        -     3/11  unscored: no ground truth
-union    ekf                -              -                -        -        -  absent: no ground truth to start the INS from
+union    ekf                -              -                -        -        -  absent: the filter could not initialise itself
 VO frame pairs per second (front-end + back-end, compilation included): visible 12.50"""  # noqa: E501
 
 
 def test_format_table_text():
     # Written by hand: each column as wide as its longest cell (the rule under "status" as
-    # wide as the longest status, 45 characters), numbers right-aligned, text left-aligned,
+    # wide as the longest status, 46 characters), numbers right-aligned, text left-aligned,
     # two spaces between columns, no trailing blanks; rows in the METHODS order; the frame
     # rate line lists the configurations that have one.
     assert report.format_table(_result()).splitlines() == TABLE.splitlines()
