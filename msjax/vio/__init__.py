@@ -6,15 +6,18 @@ Imports geometry, ba, filters, vision and data (STYLE.md "Layout"); DESIGN.md §
 from msjax.vio import (
     body_motion,
     configs,
+    estimator,
     graph,
     gyro_check,
     params,
     pipeline,
+    selfinit,
     stereo_vo,
     visual,
     vo_runner,
 )
 from msjax.vio.configs import CameraConfig
+from msjax.vio.estimator import Estimator, FrameEstimate
 from msjax.vio.params import VioParams
 from msjax.vio.pipeline import CONFIGS, run_sequence
 from msjax.vio.stereo_vo import MotionEstimate, VoOptions, VOStatus, estimate_motion
@@ -22,6 +25,8 @@ from msjax.vio.stereo_vo import MotionEstimate, VoOptions, VOStatus, estimate_mo
 __all__ = [
     "CONFIGS",
     "CameraConfig",
+    "Estimator",
+    "FrameEstimate",
     "MotionEstimate",
     "VOStatus",
     "VoOptions",
@@ -30,10 +35,12 @@ __all__ = [
     "estimate_motion",
     "gyro_check",
     "configs",
+    "estimator",
     "graph",
     "params",
     "pipeline",
     "run_sequence",
+    "selfinit",
     "stereo_vo",
     "visual",
     "vo_runner",

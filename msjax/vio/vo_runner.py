@@ -38,8 +38,9 @@ from msjax.vio.stereo_vo import VoOptions
 from msjax.vision.frontend import FrontendOptions
 
 __all__ = [
-    "MIN_INLIERS", "FrontendArrays", "backend_measurements", "frontend_arrays",
-    "frontend_outputs", "pair_keys", "resolved_vo_options", "visual_measurements",
+    "MIN_INLIERS", "PAIR_FEATURES", "FrontendArrays", "backend_batch", "backend_measurements",
+    "frontend_arrays", "frontend_outputs", "masked", "pair_keys", "resolved_vo_options", "usable",
+    "visual_measurements",
 ]
 
 MIN_INLIERS = 20
@@ -52,7 +53,7 @@ _BIG = 1e6  # covariance (m², rad²) of a pair without measurement, never used 
 _BACKENDS: dict[VoOptions, Callable] = {}
 
 
-def _backend(options: VoOptions):
+def backend_batch(options: VoOptions):
     """The jitted `estimate_motion` over a batch for one set of static options (compiled once):
     `jax.vmap` on accelerators, `jax.lax.map` on CPU."""
     if options not in _BACKENDS:
@@ -93,31 +94,32 @@ def _run_backend(
     body_from_camera: se3.Pose,
     stats: np.ndarray,
     onehot: np.ndarray,
+    batch: int = BATCH,
 ):
     """`estimate_motion`, `body_measurement` and the noise model's pair features
     (`noise.pair_features`, with the image statistics `stats` and the modality `onehot`) over
-    all pairs in chunks of `BATCH`.
+    all pairs in chunks of `batch` (the online `vio.estimator` takes chunks of one pair).
 
     The last chunk is padded with fully masked problems. Returns numpy `(z, z_cov,
     num_inliers, status values, features)`.
     """
-    fn = _backend(options)
+    fn = backend_batch(options)
     m = keys.shape[0]
-    pad = (-m) % BATCH
+    pad = (-m) % batch
     if pad:
         keys = jnp.concatenate([keys, jax.random.split(jax.random.key(0), pad)])
         arrays = {k: np.concatenate([v, np.zeros((pad, *v.shape[1:]), v.dtype)])
                   for k, v in arrays.items()}  # fmt: skip
         stats = np.concatenate([stats, np.zeros((pad, 2))])
     outs = []
-    for i in range(0, m + pad, BATCH):
-        sl = slice(i, i + BATCH)
+    for i in range(0, m + pad, batch):
+        sl = slice(i, i + batch)
         est = fn(
             keys[sl], arrays["points"][sl], arrays["pixels"][sl], arrays["mask"][sl],
             arrays["pixels_right"][sl], arrays["mask_right"][sl], camera, baseline,
         )  # fmt: skip
         z, z_cov = body_measurements(est.motion, est.covariance, body_from_camera)
-        feats = _FEATURES(z, z_cov, est.inliers, arrays["mask"][sl], arrays["points"][sl],
+        feats = PAIR_FEATURES(z, z_cov, est.inliers, arrays["mask"][sl], arrays["points"][sl],
                           est.cost, est.num_inliers, stats[sl], onehot)  # fmt: skip
         outs.append((np.asarray(z), np.asarray(z_cov), np.asarray(est.num_inliers),
                      np.asarray(est.status).astype(int), np.asarray(feats)))  # fmt: skip
@@ -126,7 +128,7 @@ def _run_backend(
 
 # The noise model's pair features over a batch; the modality is an array argument (one-hot):
 # one compilation serves every configuration.
-_FEATURES = jax.jit(jax.vmap(noise.pair_features, in_axes=(0, 0, 0, 0, 0, 0, 0, 0, None)))
+PAIR_FEATURES = jax.jit(jax.vmap(noise.pair_features, in_axes=(0, 0, 0, 0, 0, 0, 0, 0, None)))
 
 
 def image_statistics(seq: Sequence, config: "str | configs.CameraConfig", num_frames: int):
@@ -315,6 +317,20 @@ def pair_keys(seed: int, pairs: int):
     return jax.random.split(jax.random.key(seed), pairs)
 
 
+def usable(fe_status, vo_status, z, z_cov, inliers, min_inliers: int) -> np.ndarray:
+    """Which pairs give a measurement: front-end and VO ok, finite, `min_inliers` BA inliers."""
+    finite = np.all(np.isfinite(z), axis=1) & np.all(np.isfinite(z_cov), axis=(1, 2))
+    return (fe_status == 0) & (vo_status == 0) & finite & (inliers >= min_inliers)
+
+
+def masked(ok, z, z_cov, features):
+    """The pairs' `z`, `z_cov`, `features` with the unmeasured ones zero / `1e6 I` / zero."""
+    z = np.where(ok[:, None], z, 0.0)
+    z_cov = np.where(ok[:, None, None], z_cov, _BIG * np.eye(6))
+    features = np.where(ok[:, None] & np.isfinite(features), features, 0.0)
+    return z, z_cov, features
+
+
 def backend_measurements(
     seq: Sequence,
     config: "str | configs.CameraConfig",
@@ -345,8 +361,7 @@ def backend_measurements(
         image_statistics(seq, config, num_frames),
         noise.modality_onehot(configs.get(config).modality),
     )
-    finite = np.all(np.isfinite(z), axis=1) & np.all(np.isfinite(z_cov), axis=(1, 2))
-    ok = (fe_status == 0) & (vo_status == 0) & finite & (inliers >= min_inliers)
+    ok = usable(fe_status, vo_status, z, z_cov, inliers, min_inliers)
     consistency = None
     if gyro_check is not None and seq.imu is not None:
         times = np.asarray(seq.cameras[reference].timestamps)[:num_frames]
@@ -355,9 +370,7 @@ def backend_measurements(
                        rg, np.diff(times), gyro_noise_density=GYRO_NOISE_DENSITY)  # fmt: skip
         consistency = gyro_consistency(nis, ok)
         ok, vo_status = gyro_gate(ok, vo_status, consistency, gyro_check)
-    z = np.where(ok[:, None], z, 0.0)
-    z_cov = np.where(ok[:, None, None], z_cov, _BIG * np.eye(6))
-    features = np.where(ok[:, None] & np.isfinite(features), features, 0.0)
+    z, z_cov, features = masked(ok, z, z_cov, features)
     t2 = time.perf_counter()
     return VisualMeasurements(
         z, z_cov, ok, fe_status, vo_status, inliers,
