@@ -17,9 +17,14 @@ whole, which no online estimator can know in advance; online it is not applied.
 
 Frames must lie on IMU samples (`frames.TIME_TOLERANCE`), as in the batch path
 (`data.sequence.imu_at_frames` puts them there for a recording); the IMU must have reached a
-frame's time before the frame is added. The start is a `NominalState` at the first frame (the
-ground truth's, or `vio.selfinit.self_initialize` on a first batch of frames). Measuring
-configurations only (visible, thermal, multispectral, fourway); "union" is the batch path's.
+frame's time before the frame is added. The start is a `NominalState` at the first frame (e.g.
+the ground truth's), or None: then the estimator initialises itself as the batch path does
+without ground truth (`vio.selfinit.self_initialize` on the VO of the first frames: at rest as
+soon as `REST_FRAMES` pairs are still, moving once a frame past `selfinit.WINDOW` seconds
+arrives). Until then `add_frame` returns None; the frame that completes the start returns its
+estimate, and `history` holds every estimate so far, the earlier frames' included (the filter
+runs over the buffered intervals from the start found). Measuring configurations only
+(visible, thermal, multispectral, fourway); "union" is the batch path's.
 
 Each `FrameEstimate` carries the time spent in the front-end, back-end and filter, which
 `benchmarks/online.py` reports as p50 / p99 latencies.
@@ -41,9 +46,10 @@ from msjax.filters.error_state import FilterState, initial_state
 from msjax.filters.gate import chi2_ppf
 from msjax.filters.measurements import RelativePose
 from msjax.filters.state import NominalState
-from msjax.vio import configs, graph, noise
-from msjax.vio.body_motion import body_measurements
-from msjax.vio.frames import TIME_TOLERANCE
+from msjax.geometry import se3
+from msjax.vio import configs, graph, noise, selfinit
+from msjax.vio.body_motion import body_measurements, compose_trajectory, fill_constant_velocity
+from msjax.vio.frames import TIME_TOLERANCE, Frames
 from msjax.vio.fusion import SLOTS
 from msjax.vio.params import VioParams
 from msjax.vio.stereo_vo import VoOptions
@@ -97,8 +103,9 @@ class Estimator:
     Args:
         rig: the cameras' calibration (`data.RigCalibration`).
         config: "visible", "thermal", "multispectral" or "fourway".
-        params: the filter's parameters (`vio.params.VioParams`).
-        start: the state at the first frame.
+        params: the filter's parameters (`vio.params.VioParams`; a self-initialised start
+            calls for `selfinit.INITIAL_SIGMA`, which the batch path takes by default).
+        start: the state at the first frame, or None to initialise itself (module note).
         start_time: the first frame's time (s).
         seed: RANSAC seed (the batch path's `seed`: pair k gets key k of it).
         frontend_options, vo_options, min_inliers: as `vio.visual.visual_measurements`
@@ -112,7 +119,7 @@ class Estimator:
         config: str = "visible",
         *,
         params: VioParams,
-        start: NominalState,
+        start: NominalState | None,
         start_time: float,
         seed: int = 0,
         frontend_options: "FrontendOptions | Mapping[str, Any] | None" = None,
@@ -133,8 +140,15 @@ class Estimator:
             raise InputError("vo_options: a motion prior needs its frame interval dt online")
         self.reference = rig.stereo_pairs[cfg.reference_pair][0]
         self.params, self.seed, self.min_inliers = params, int(seed), int(min_inliers)
-        sigma = params.initial_sigma()
-        self.state = initial_state(start, jnp.repeat(sigma, 3))
+        self.state: FilterState | None = None
+        if start is not None:
+            self.state = initial_state(start, jnp.repeat(params.initial_sigma(), 3))
+        self.init: selfinit.SelfInit | None = None
+        self.history: list[FrameEstimate] = []
+        self._pending: list[tuple] = []  # intervals measured before the start was found
+        self._all_imu: list[tuple[float, np.ndarray, np.ndarray]] = []  # until the start
+        self._frame_times = [float(start_time)]
+        self._frame_imu = [0]  # each frame's index in `_all_imu`
         self._modalities = graph.modality_indices((cfg.modality,) + ("visible",) * (SLOTS - 1))
         self._onehot = noise.modality_onehot(cfg.modality)
         self._camera = type(self.frontend.camera)(
@@ -150,7 +164,10 @@ class Estimator:
         if self._imu and t <= self._imu[-1][0]:
             raise InputError(f"IMU samples must arrive in time order: {t} after "
                              f"{self._imu[-1][0]}")  # fmt: skip
-        self._imu.append((float(t), np.asarray(gyro, np.float64), np.asarray(accel, np.float64)))
+        sample = (float(t), np.asarray(gyro, np.float64), np.asarray(accel, np.float64))
+        self._imu.append(sample)
+        if self.state is None:
+            self._all_imu.append(sample)
 
     def _measure(self, first: Frame, second: Frame) -> tuple[dict, dict[str, float]]:
         t0 = time.perf_counter()
@@ -193,6 +210,8 @@ class Estimator:
             raise InputError(f"frame at {t:.9f} s is not after the previous frame")
         samples = self._imu[i0:i1 + 1]
         del self._imu[:i1]  # the frame's sample starts the next interval
+        if self.state is None:
+            self._frame_imu.append(self._frame_imu[-1] + i1 - i0)
         gyro = np.stack([s[1] for s in samples[:-1]])
         accel = np.stack([s[2] for s in samples[:-1]])
         return np.diff([s[0] for s in samples]), gyro, accel
@@ -204,9 +223,55 @@ class Estimator:
             if abs(t - self._time) > TIME_TOLERANCE:
                 raise InputError(f"the first frame is at {t} s, the start at {self._time} s")
             self._frame = frame
+            if self.state is None:  # the IMU of the start's fit begins at the first frame
+                times = np.array([x[0] for x in self._all_imu])
+                if times.size:
+                    self._all_imu = self._all_imu[int(np.argmin(np.abs(times - t))):]
             return None
         dt, gyro, accel = self._interval_imu(t)  # first: a frame the IMU has not reached
         meas, timing = self._measure(self._frame, frame)
+        self._frame, self._time, self._pairs = frame, float(t), self._pairs + 1
+        if self.state is None:
+            self._pending.append((float(t), meas, timing, dt, gyro, accel))
+            self._frame_times.append(float(t))
+            if not self._start_found():
+                return None
+            pending, self._pending = self._pending, []
+            for args in pending:
+                self.history.append(self._filter(*args))
+            return self.history[-1]
+        self.history.append(self._filter(float(t), meas, timing, dt, gyro, accel))
+        return self.history[-1]
+
+    def _start_found(self) -> bool:
+        """Try the self-initialisation on the frames so far (module note)."""
+        times = np.asarray(self._frame_times)
+        k = times.size
+        motions = np.stack([p[1]["z"] for p in self._pending])
+        ok = np.array([p[1]["ok"] for p in self._pending])
+        poses = compose_trajectory(se3.identity(), fill_constant_velocity(motions, ok))
+        rot, pos = np.asarray(poses.rotation), np.asarray(poses.translation)
+        if k < selfinit.REST_FRAMES + 1:
+            return False
+        at_rest = selfinit.at_rest(rot[: selfinit.REST_FRAMES + 1],
+                                   pos[: selfinit.REST_FRAMES + 1]) > selfinit.REST_FRAMES
+        past = times[-1] > times[0] + selfinit.WINDOW
+        if not (at_rest or (past and k >= 4)):
+            return False
+        # The frames the batch path would fit: those up to the window (at least 3).
+        use = k if at_rest else max(3, int(np.searchsorted(times, times[0] + selfinit.WINDOW,
+                                                           side="right")))  # fmt: skip
+        imu = self._all_imu[: self._frame_imu[use - 1] + 1]
+        fr = Frames(times[:use], np.asarray(self._frame_imu[:use]), None, np.zeros(3),
+                    np.array([x[0] for x in imu]), np.stack([x[1] for x in imu]),
+                    np.stack([x[2] for x in imu]), "")  # fmt: skip
+        head = se3.Pose(poses.rotation[:use], poses.translation[:use])
+        self.init = selfinit.self_initialize(fr, head)
+        self.state = initial_state(self.init.nominal, jnp.repeat(self.params.initial_sigma(), 3))
+        self._all_imu = []
+        return True
+
+    def _filter(self, t, meas, timing, dt, gyro, accel) -> FrameEstimate:
         t2 = time.perf_counter()
         n = dt.shape[0]
         pad = (-n) % INTERVAL_BUCKET
@@ -221,7 +286,6 @@ class Estimator:
         )  # fmt: skip
         pos = np.asarray(pos)
         timing["filter"] = time.perf_counter() - t2
-        self._frame, self._time, self._pairs = frame, float(t), self._pairs + 1
         return FrameEstimate(float(t), pos, np.asarray(quat), np.asarray(cov), meas["ok"],
                              bool(np.asarray(acc)[0]), float(np.asarray(nis)[0]), timing)
 

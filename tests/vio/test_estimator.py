@@ -70,3 +70,39 @@ def test_bad_input_is_refused_with_one_line():
     assert est.add_frame(fr.times[0], Frame(0, {})) is None
     with pytest.raises(InputError, match="no IMU sample within"):  # the IMU has not reached it
         est.add_frame(fr.times[1], Frame(1, {}))
+
+
+@pytest.mark.slow  # renders 2.5 s of frames at 320x240
+@pytest.mark.parametrize("rest", [0.0, 1.0], ids=["moving", "at-rest"])
+def test_online_self_initialisation_equals_the_batch_run_without_groundtruth(rest):
+    # start=None: the estimator finds its start as the batch path does without ground truth
+    # (moving: once a frame past the 2 s window arrives; at rest: after 5 still pairs) and
+    # then gives every frame's estimate, equal to the batch EKF's.
+    import dataclasses
+
+    from msjax.vio import selfinit
+
+    seq = synthetic.sequence("traj1-none-empty", duration=2.5, resolution=(320, 240),
+                             static_start=rest)  # fmt: skip
+    n = len(seq.cameras["visible_left"].timestamps)
+    batch = pipeline.run_sequence(dataclasses.replace(seq, groundtruth=None), ["visible"],
+                                  progress=False)  # fmt: skip
+    ekf = batch["trajectories"]["visible"]["ekf"]
+    fr = prepare(seq, "visible_left")
+    params = vp.for_sequence(seq).replace(initial_sigma=selfinit.INITIAL_SIGMA)
+    est = Estimator(seq.rig, "visible", params=params, start=None, start_time=fr.times[0])
+    t_imu = np.asarray(seq.imu.timestamps)
+    gyro, accel = np.asarray(seq.imu.gyro), np.asarray(seq.imu.accel)
+    i, first = 0, None
+    for k in range(n):
+        while i < t_imu.size and t_imu[i] <= fr.times[k] + 1e-6:
+            est.add_imu(t_imu[i], gyro[i], accel[i])
+            i += 1
+        if est.add_frame(fr.times[k], seq.frame(k, est.frontend.cameras)) is not None:
+            first = k if first is None else first
+    assert est.init is not None
+    assert est.init.method == batch["init"]["visible"]["method"]
+    assert est.init.method == ("static" if rest else "visual-inertial")
+    assert first == (selfinit.REST_FRAMES if rest else 41)  # 20 Hz: the frame after 2 s
+    assert len(est.history) == n - 1
+    np.testing.assert_allclose([o.position for o in est.history], ekf.positions[1:], atol=1e-9)
