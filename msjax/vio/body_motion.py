@@ -12,7 +12,7 @@ is the per-pair fusion of two configurations' motions ("union").
 Re-exported by `msjax.vio.visual`.
 """
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -56,6 +56,9 @@ class VisualMeasurements(NamedTuple):
             few measured pairs); above `GYRO_CONSISTENCY` no pair is measured.
         features: (N-1, F) the pair features of the learned noise model
             (`msjax.vio.noise.FEATURES`, 0 where not measured); None for simulated VO.
+        frontend: the stacked front-end output (`msjax.vio.vo_runner.FrontendArrays`) where
+            it was kept (`visual_measurements(..., keep_frontend=True)`, for viewers); None
+            otherwise.
     """
 
     z: np.ndarray
@@ -67,6 +70,7 @@ class VisualMeasurements(NamedTuple):
     timing: dict[str, float]
     gyro_consistency: float | None = None
     features: np.ndarray | None = None
+    frontend: Any = None
 
 
 def from_body_motions(

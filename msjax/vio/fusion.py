@@ -101,11 +101,14 @@ class FilterResult(NamedTuple):
             skipped).
         outputs: the relative model's `graph.Estimate` or the absolute model's
             `eskf.RunOutputs` (two slots; padded with skipped rows and steps at the end).
+        pose_covariance: (N, 6, 6) numpy covariance of the pose error `[δp, δθ]` at the
+            frame times (frame 0: the initial one).
     """
 
     trajectory: Trajectory
     counts: dict[str, Any]
     outputs: "graph.Estimate | eskf.RunOutputs"
+    pose_covariance: np.ndarray
 
 
 def run_filter(
@@ -153,6 +156,7 @@ def run_filter(
         has, acc, nis = (np.asarray(x)[:rows] for x in (est.measured, est.accepted, est.nis))
         status = np.asarray(est.status)[: local[-1]]
         pos, quat = np.asarray(est.positions)[: rows + 1], np.asarray(est.quaternions)[: rows + 1]
+        pose_cov = np.asarray(est.pose_covariance)[: rows + 1]
         outputs: Any = est
     else:
         if modalities is not None:
@@ -166,6 +170,9 @@ def run_filter(
                               np.asarray(out.states.position)[steps]])  # fmt: skip
         quat = np.concatenate([np.asarray(x0.quaternion)[None],
                                np.asarray(out.states.quaternion)[steps]])  # fmt: skip
+        sigma = np.asarray(params.initial_sigma(), np.float64)
+        first = np.diag(np.repeat(sigma[[0, 2]], 3) ** 2)  # position and attitude
+        pose_cov = np.concatenate([first[None], np.asarray(out.pose_covariance)[steps]])
         outputs = out
     gate = float(chi2_ppf(params.gate_probability, 6.0))
     used = slice(0, len(slots))
@@ -180,7 +187,7 @@ def run_filter(
         "skipped": (~has).sum(axis=0).tolist(),
         "imu_steps_skipped": eskf.FilterStatus.counts(status)["imu_skipped"],
     }
-    return FilterResult(Trajectory(fr.times, pos, quat), counts, outputs)
+    return FilterResult(Trajectory(fr.times, pos, quat), counts, outputs, pose_cov)
 
 
 def _ext(x, count, fill=0.0):

@@ -214,6 +214,7 @@ def run_sequence(
     min_inliers: int = MIN_INLIERS,
     measure: Callable[[str], VisualMeasurements] | None = None,
     workers: int | None = None,
+    details: bool = False,
 ) -> dict[str, Any]:
     """INS, VO and EKF for each configuration, scored against the ground truth.
 
@@ -234,6 +235,11 @@ def run_sequence(
         measure: replaces the front-end + VO back-end: `measure(base_config)` ->
             `VisualMeasurements` (e.g. simulated VO in tests).
         workers: front-end threads (`visual_measurements`; None: one per core, at most 4).
+        details: also return what a viewer draws (`msjax.studies.viewer`): the result's
+            "details" holds `{"frontend": {modality: vo_runner.FrontendArrays},
+            "pose_covariance": {config: (N, 6, 6) EKF pose covariance at the frames},
+            "frontend_options": the front-end options used}` (no front-end arrays with
+            `measure`).
 
     Returns:
         `{"sequence", "seed", "frames", "results": {config: {"ins"|"vo"|"ekf": {"ate",
@@ -296,7 +302,7 @@ def run_sequence(
                 cache[name] = visual_measurements(
                     seq, name, n, seed=seed, progress=progress,
                     frontend_options=fe_options, vo_options=be_options,
-                    min_inliers=min_inliers, workers=workers,
+                    min_inliers=min_inliers, workers=workers, keep_frontend=details,
                 )  # fmt: skip
         return cache[name]
 
@@ -305,6 +311,7 @@ def run_sequence(
     timing: dict[str, dict[str, float | None]] = {}
     input_errors: dict[str, str] = {}
     inits: dict[str, dict] = {}
+    covariances: dict[str, np.ndarray] = {}
     for cfg in chosen:
         config = cfg.name
         trajectories[config] = {} if ins_traj is None else {"ins": ins_traj}
@@ -341,6 +348,7 @@ def run_sequence(
                 filt = run_filter(run_frames, [base(m) for m in names], model=model,
                                   params=params, modalities=names)  # fmt: skip
                 trajectories[config]["ekf"] = filt.trajectory
+                covariances[config] = filt.pose_covariance
                 ekf_entry = {**score(groundtruth, filt.trajectory), "counts": filt.counts}
             else:
                 ekf_entry = absent_entry(ABSENT_NO_IMU if fr is None else ABSENT_NO_START)
@@ -364,7 +372,7 @@ def run_sequence(
                 input_errors[config] = " ".join(str(e).split())
             failed = failed_entry(message)
             results[config] = {"ins": ins_entry, "vo": failed, "ekf": dict(failed)}
-    return {
+    out: dict[str, Any] = {
         "sequence": seq.name,
         "seed": int(seed),
         "frames": int(n),
@@ -376,3 +384,8 @@ def run_sequence(
         "input_errors": input_errors,
         "init": inits,
     }
+    if details:
+        kept = {m: vm.frontend for m, vm in cache.items() if vm.frontend is not None}
+        out["details"] = {"frontend": kept, "pose_covariance": covariances,
+                          "frontend_options": fe_options}  # fmt: skip
+    return out

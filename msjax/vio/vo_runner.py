@@ -204,6 +204,7 @@ def visual_measurements(
     min_inliers: int = MIN_INLIERS,
     workers: int | None = None,
     gyro_check: float | None = GYRO_CONSISTENCY,
+    keep_frontend: bool = False,
 ) -> VisualMeasurements:
     """Front-end over the frame pairs (tqdm), then the VO back-end batched over the pairs.
 
@@ -226,6 +227,8 @@ def visual_measurements(
         gyro_check: with an IMU in `seq`, the configuration is not measured at all (every pair
             `inconsistent_with_gyro`) when its `gyro_consistency` exceeds this
             (`GYRO_CONSISTENCY`); None: no check.
+        keep_frontend: keep the stacked front-end output (`FrontendArrays`) in the result's
+            `frontend` field (a viewer draws its tracks and points).
 
     Returns:
         `VisualMeasurements` in the body frame.
@@ -234,10 +237,11 @@ def visual_measurements(
         seq, config, num_frames, frontend_options=frontend_options, workers=workers,
         progress=progress,
     )  # fmt: skip
-    return backend_measurements(
+    vm = backend_measurements(
         seq, config, arrays, seed=seed, vo_options=vo_options, min_inliers=min_inliers,
         gyro_check=gyro_check,
     )  # fmt: skip
+    return vm._replace(frontend=arrays) if keep_frontend else vm
 
 
 class FrontendArrays(NamedTuple):

@@ -335,6 +335,19 @@ class Frontend:
         z2, z3, f = np.zeros((n, 2)), np.zeros((n, 3)), np.zeros(n, bool)
         return FrontendOutput(z3, z2, z2.copy(), f, f.copy(), int(status), counts)
 
+    def rectified(self, frame: Frame) -> tuple[np.ndarray, np.ndarray]:
+        """The reference pair's left and right images of `frame` as the front-end works on
+        them: grey, thermal destriped and normalised to uint8, rectified (the pixels of
+        `FrontendOutput` are in these images)."""
+        if not isinstance(frame, Frame):
+            raise ValueError(f"frame must be a msjax.data.Frame, got {type(frame).__name__}")
+        names = (self._main.left_name, self._main.right_name)
+        missing = [n for n in names if n not in frame.images]
+        if missing:
+            raise ValueError(f"frame {frame.index} has no image of camera(s) {missing}")
+        f = self._main.frame(frame, features=False)
+        return f["left"], f["right"]
+
     def process(self, first: Frame, second: Frame) -> FrontendOutput:
         """Correspondences from frame `first` to frame `second` (`FrontendOutput`; never
         raises on content).
