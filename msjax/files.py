@@ -133,6 +133,11 @@ def mark_json(obj: dict[str, Any], command: str) -> dict[str, Any]:
 
 
 _PNG = b"\x89PNG\r\n\x1a\n"
+_RRD = b"RRF2"
+RRD_APPLICATION = "msjax-run"
+"""The application id of the Rerun recordings msjax writes (`msjax run --rerun`)."""
+# The id as the recording's first message (its store info, protobuf, uncompressed) holds it.
+RRD_APPLICATION_TAG = b"\x0a" + bytes([len(RRD_APPLICATION)]) + RRD_APPLICATION.encode()
 
 
 def _png_chunk(kind: bytes, data: bytes) -> bytes:
@@ -165,13 +170,17 @@ def _png_marked(path: pathlib.Path) -> bool:
 
 def is_own_file(path: PathLike) -> bool:
     """Whether the file at `path` was written by msjax (a JSON object with a top-level "msjax"
-    key, `mark_json`; or a PNG with an msjax tEXt chunk, `mark_png`). Reads only the file."""
+    key, `mark_json`; a PNG with an msjax tEXt chunk, `mark_png`; or a Rerun recording whose
+    application id is `RRD_APPLICATION`, `msjax.studies.viewer`). Reads only the file."""
     path = pathlib.Path(path)
     try:
         with open(path, "rb") as f:
             start = f.read(8)
         if start == _PNG:
             return _png_marked(path)
+        if start[:4] == _RRD:  # a Rerun recording: its application id, in the first message
+            with open(path, "rb") as f:
+                return RRD_APPLICATION_TAG in f.read(1024)
         if start.lstrip()[:1] == b"{" and path.stat().st_size < 64 * 2**20:
             obj = json.loads(path.read_text(encoding="utf-8"))
             return isinstance(obj, dict) and isinstance(obj.get("msjax"), dict)
@@ -424,7 +433,8 @@ def prepare_output_dir(
 
 
 __all__ = [
-    "MARKER", "CacheWarning", "atomic_dir", "atomic_open", "atomic_path", "atomic_write",
-    "check_output_dir", "check_output_file", "is_inside", "is_own_file", "mark_json",
-    "mark_png", "nested_outputs", "prepare_output_dir", "read_marker", "warn_corrupt",
+    "MARKER", "RRD_APPLICATION", "RRD_APPLICATION_TAG", "CacheWarning", "atomic_dir",
+    "atomic_open", "atomic_path", "atomic_write", "check_output_dir", "check_output_file",
+    "is_inside", "is_own_file", "mark_json", "mark_png", "nested_outputs", "prepare_output_dir",
+    "read_marker", "warn_corrupt",
 ]  # fmt: skip

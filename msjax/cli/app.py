@@ -191,8 +191,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", default=None, help="also write the summary JSON here")
     p.add_argument(
+        "--rerun", default=None, metavar="FILE.rrd",
+        help="also write a Rerun recording (images with tracked and matched features, stereo "
+        "points, trajectories, covariance ellipsoids; needs the optional rerun-sdk: "
+        "pip install 'msjax[viewer]'); open it with `rerun FILE.rrd`",
+    )  # fmt: skip
+    p.add_argument(
         "--overwrite", action="store_true",
-        help="replace a non-empty --out folder (or --json file) msjax run did not write",
+        help="replace a non-empty --out folder (or --json / --rerun file) msjax run did not "
+        "write",
     )  # fmt: skip
     p.add_argument(
         "--frames", type=int_range(2), default=None, help="use only the first N frames (N >= 2)"

@@ -224,6 +224,20 @@ def run(args: argparse.Namespace) -> int:
         if files.is_inside(args.json, args.out):
             raise InputError(f"--json {args.json}: is inside --out {args.out}, which already "
                              "holds summary.json")  # fmt: skip
+    recording = getattr(args, "rerun", None)
+    if recording is not None:
+        from msjax.studies import viewer
+
+        if not viewer.available():
+            raise InputError("--rerun needs the optional rerun-sdk: pip install "
+                             "'msjax[viewer]' (or leave --rerun out)")  # fmt: skip
+        files.check_output_file(recording, what="--rerun", overwrite=args.overwrite,
+                                inputs=inputs)  # fmt: skip
+        if files.is_inside(recording, args.out):
+            raise InputError(f"--rerun {recording}: is inside --out {args.out}, which "
+                             "msjax run replaces as a whole; write it beside")  # fmt: skip
+        if args.json is not None and os.path.realpath(recording) == os.path.realpath(args.json):
+            raise InputError(f"--rerun {recording}: is the --json file")
     if args.euroc is not None:
         seq = euroc.read_sequence(args.euroc)
         # Without imu0/ or ground truth the run is VO only / unscored (msjax.vio.pipeline);
@@ -257,7 +271,7 @@ def run(args: argparse.Namespace) -> int:
     # Every source `msjax run` reads has an IMU preset or no IMU (`params.PRESETS`).
     result = pipeline.run_sequence(
         seq, configs, frames=args.frames, seed=args.seed, progress=not args.quiet,
-        model=args.model, workers=args.workers, params=params,
+        model=args.model, workers=args.workers, params=params, details=recording is not None,
     )  # fmt: skip
     if bag is not None:  # the bag's time policy and the IMU samples put at frame times
         result["input"] = {"bag": seq.metadata.get("bag", {}),
@@ -277,6 +291,12 @@ def run(args: argparse.Namespace) -> int:
         files.atomic_write(args.json, report.summary_json(result))
         written.append(args.json)
     print(f"wrote {len(written)} files to {args.out}")
+    if recording is not None:
+        with files.atomic_path(recording) as tmp:
+            logged = viewer.write_recording(tmp, seq, result, table=report.format_table(result))
+        print(f"wrote the Rerun recording {recording}: {logged['frames']} frames, "
+              f"{logged['images']} images, {logged['tracked']} tracked features, "
+              f"{logged['ellipsoids']} covariance ellipsoids (open it with `rerun {recording}`)")
     if not report.any_measured(result):
         bad = result.get("input_errors") or {}
         if bad:  # nothing measured because an input is bad (an undecodable image): exit 2
