@@ -208,9 +208,9 @@ def write_recording(
                             rr.Points3D(pts_b @ r_wb.T + t_wb, radii=[0.02]))  # fmt: skip
                     counts["points"] += int(mask.sum())
             for m, arrays in fronts.items():
-                fe = frontends[m]
-                left, right = fe.rectified(seq.frame(k, fe.cameras))
                 if images != "none":
+                    fe = frontends[m]
+                    left, right = fe.rectified(seq.frame(k, fe.cameras))
                     rec.log(f"frontend/{m}/left", _encoded(left, images))
                     rec.log(f"frontend/{m}/right", _encoded(right, images))
                     counts["images"] += 2

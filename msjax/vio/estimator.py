@@ -111,6 +111,8 @@ class Estimator:
         frontend_options, vo_options, min_inliers: as `vio.visual.visual_measurements`
             (a prior's `dt` must be given in `vo_options`: there is no sequence to take it
             from).
+        frontend_threads: `vision.Frontend(threads=)`: 2 (default) extracts a frame's right
+            corners beside its left ones, for latency; the same estimates.
     """
 
     def __init__(
@@ -125,6 +127,7 @@ class Estimator:
         frontend_options: "FrontendOptions | Mapping[str, Any] | None" = None,
         vo_options: "VoOptions | Mapping[str, Any] | None" = None,
         min_inliers: int = MIN_INLIERS,
+        frontend_threads: int = 2,
     ):
         from msjax import vision
 
@@ -133,7 +136,8 @@ class Estimator:
             raise InputError(f"the online estimator runs measuring configurations, not "
                              f"{cfg.name!r}")  # fmt: skip
         self.config = cfg
-        self.frontend = vision.Frontend(rig, cfg.frontend, FrontendOptions.of(frontend_options))
+        self.frontend = vision.Frontend(rig, cfg.frontend, FrontendOptions.of(frontend_options),
+                                        threads=frontend_threads)  # fmt: skip
         self.vo_options = VoOptions.of(vo_options)
         if self.vo_options.dt is None and (self.vo_options.max_speed is not None
                                            or self.vo_options.max_rate is not None):

@@ -162,8 +162,10 @@ def _gray(image: np.ndarray) -> np.ndarray:
 class _Pair:
     """One rectified stereo pair of the front-end and its per-frame cache (by `Frame.index`)."""
 
-    def __init__(self, rig: RigCalibration, left: str, right: str, polarity: bool, options):
+    def __init__(self, rig: RigCalibration, left: str, right: str, polarity: bool, options,
+                 pool=None):
         self.left_name, self.right_name = left, right
+        self.pool = pool  # a thread for the right image's corners (Frontend(threads=2))
         self.left_calib, self.right_calib = rig.cameras[left], rig.cameras[right]
         self.rect = stereo.Rectifier(self.left_calib, self.right_calib)
         self.polarity = polarity
@@ -211,13 +213,17 @@ class _Pair:
                         for s in (self.left_calib, self.right_calib))  # fmt: skip
             kw = dict(grid=o["grid"], min_distance=o["min_distance"],
                       polarity_invariant=self.polarity)  # fmt: skip
+            # Twice the corners on the right: corners are detected independently in the two
+            # images, and a denser right set more often holds the left corner's partner (on
+            # the synthetic visible pairs 2x raises the correct matches by a quarter).
+            want_right = not self.polarity and o["stereo_matcher"] == "descriptor"
+            kw_r = dict(capacity=2 * n, quality=q_r, region=region_r, **kw)
+            pending = (self.pool.submit(ft.extract, f["right"], **kw_r)
+                       if want_right and self.pool is not None else None)  # fmt: skip
             fl = ft.extract(f["left"], capacity=n, quality=q_l, region=region_l, **kw)
             fr = None
-            if not self.polarity and o["stereo_matcher"] == "descriptor":
-                # Twice the corners on the right: corners are detected independently in the
-                # two images, and a denser right set more often holds the left corner's partner
-                # (on the synthetic visible pairs 2x raises the correct matches by a quarter).
-                fr = ft.extract(f["right"], capacity=2 * n, quality=q_r, region=region_r, **kw)
+            if want_right:
+                fr = pending.result() if pending is not None else ft.extract(f["right"], **kw_r)
         fx, base = float(np.asarray(self.rect.camera.fx)), self.rect.baseline
         if self.polarity:
             # Cross-modal: correlate along the row instead of matching right corners (module
@@ -264,6 +270,8 @@ class Frontend:
         rig: RigCalibration,
         config: str,
         options: "FrontendOptions | None" = None,
+        *,
+        threads: int = 1,
         **overrides: Any,
     ):
         """Build rectification maps and options.
@@ -274,6 +282,11 @@ class Frontend:
                 "multispectral"; "fourway" needs "visible" and "thermal").
             config: one of `CONFIGS` (the front-end mode of a `msjax.vio.configs` entry).
             options: the `FrontendOptions` (None: the defaults).
+            threads: 2 extracts the right image's corners on a second thread while the left
+                image's are extracted (OpenCV and numpy release the GIL: about 10 ms less per
+                640x480 visible frame on 2 cores), for latency (`vio.Estimator`); the output
+                is the same. 1 (default) where frames already run in parallel
+                (`vio.vo_runner.frontend_outputs`).
             **overrides: fields of `FrontendOptions` replacing those of `options`
                 (`Frontend(seq, "visible", capacity=500)`).
         """
@@ -306,12 +319,19 @@ class Frontend:
         )
         main = "visible" if config == "fourway" else config
         left, right = rig.stereo_pairs[main]
-        self._main = _Pair(rig, left, right, config == "multispectral", self._opt)
+        if threads not in (1, 2):
+            raise ValueError(f"threads must be 1 or 2, got {threads}")
+        pool = None
+        if threads == 2:
+            from concurrent.futures import ThreadPoolExecutor
+
+            pool = ThreadPoolExecutor(1, thread_name_prefix="msjax-frontend")
+        self._main = _Pair(rig, left, right, config == "multispectral", self._opt, pool)
         self._thermal: _Pair | None = None
         self._cross: _Pair | None = None
         if config == "fourway":
             tl, tr = rig.stereo_pairs["thermal"]
-            self._thermal = _Pair(rig, tl, tr, False, self._opt)
+            self._thermal = _Pair(rig, tl, tr, False, self._opt, pool)
             self._cross = _Pair(rig, left, tl, True, self._opt)
             rv, rt, rc = self._main.rect, self._thermal.rect, self._cross.rect
             # All three rectifications rotate the original cameras about their centres.
@@ -335,16 +355,19 @@ class Frontend:
         z2, z3, f = np.zeros((n, 2)), np.zeros((n, 3)), np.zeros(n, bool)
         return FrontendOutput(z3, z2, z2.copy(), f, f.copy(), int(status), counts)
 
+    @staticmethod
+    def _check_frame(frame: Frame, names) -> None:
+        if not isinstance(frame, Frame):
+            raise ValueError(f"frames must be msjax.data.Frame, got {type(frame).__name__}")
+        missing = [n for n in names if n not in frame.images]
+        if missing:
+            raise ValueError(f"frame {frame.index} has no image of camera(s) {missing}")
+
     def rectified(self, frame: Frame) -> tuple[np.ndarray, np.ndarray]:
         """The reference pair's left and right images of `frame` as the front-end works on
         them: grey, thermal destriped and normalised to uint8, rectified (the pixels of
         `FrontendOutput` are in these images)."""
-        if not isinstance(frame, Frame):
-            raise ValueError(f"frame must be a msjax.data.Frame, got {type(frame).__name__}")
-        names = (self._main.left_name, self._main.right_name)
-        missing = [n for n in names if n not in frame.images]
-        if missing:
-            raise ValueError(f"frame {frame.index} has no image of camera(s) {missing}")
+        self._check_frame(frame, (self._main.left_name, self._main.right_name))
         f = self._main.frame(frame, features=False)
         return f["left"], f["right"]
 
@@ -358,11 +381,7 @@ class Frontend:
         k = 0, 1, ...
         """
         for frame in (first, second):
-            if not isinstance(frame, Frame):
-                raise ValueError(f"frames must be msjax.data.Frame, got {type(frame).__name__}")
-            missing = [n for n in self.cameras if n not in frame.images]
-            if missing:
-                raise ValueError(f"frame {frame.index} has no image of camera(s) {missing}")
+            self._check_frame(frame, self.cameras)
         if int(first.index) == int(second.index):
             raise ValueError(f"the two frames have the same index {first.index}")
         o = self._opt

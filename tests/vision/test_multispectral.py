@@ -229,6 +229,21 @@ def test_threaded_frontend_equals_sequential(plane, config):
         vo_runner.frontend_outputs(plane, config, n, FrontendOptions(), 0, False)
 
 
+@pytest.mark.parametrize("config", ["visible", "fourway"])
+def test_two_thread_frontend_equals_one(plane, config):
+    # threads=2 extracts the right image's corners beside the left's: the same output.
+    one, two = Frontend(plane.rig, config), Frontend(plane.rig, config, threads=2)
+    for k in range(2):
+        a, b = _process(one, plane, k), _process(two, plane, k)
+        assert a.status == b.status == FrontendStatus.ok and a.counts == b.counts
+        for f in ("points", "pixels", "pixels_right", "mask", "mask_right"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    with pytest.raises(ValueError, match="threads must be 1 or 2"):
+        Frontend(plane.rig, config, threads=3)
+    with pytest.raises(ValueError, match="has no image of camera"):
+        two.rectified(plane.frame(0, ["visible_left"]))
+
+
 def test_frontend_options_are_validated_and_override():
     opts = FrontendOptions.of({"capacity": 500, "grid": [16, 5]})
     assert opts.grid == (16, 5) and hash(opts) == hash(FrontendOptions(capacity=500, grid=(16, 5)))
