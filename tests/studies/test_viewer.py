@@ -1,11 +1,13 @@
 """`msjax run --rerun`: the recording of `msjax.studies.viewer`, read back with rerun's own reader.
 
-A real `run_sequence(..., details=True)` on a short synthetic sequence (visible and union, so
-the visible and thermal front-ends) is written with lossless images and read back chunk by
-chunk (`rerun.chunk.RrdReader`). Every logged value is checked against what the run computed:
-the trajectories at each frame, the covariance rebuilt from its ellipsoid, the images against
-`Frontend.rectified`, the number of tracked and matched features, and the stereo points, which
-projected into frame k + 1 with the true pose must land where the front-end tracked them.
+Default pass, nothing compiled: the real front-end on the exactly known plane scene of
+`tests.vision` (three frames, the visible and thermal pairs), with hand-made trajectories (the
+true poses) and covariances, written with lossless images and read back chunk by chunk
+(`rerun.chunk.RrdReader`). Every logged value is checked against its source: the paths and
+positions, the covariance rebuilt from its ellipsoid, the images against `Frontend.rectified`,
+the numbers of tracked and matched features, and the stereo points, which projected into frame
+k + 1 with the true pose land where the front-end tracked them. Slow pass: the same on a real
+`run_sequence(..., details=True)` and `msjax run --rerun` end to end.
 """
 
 import sys
@@ -22,6 +24,8 @@ from msjax.vio import pipeline
 
 rr = pytest.importorskip("rerun", reason="the viewer extra (rerun-sdk) is part of [dev]")
 from rerun.chunk import RrdReader  # noqa: E402
+
+STEP = np.array([0.02, 0.0, 0.03])  # the plane scene's rig motion per frame (visible_left axes)
 
 
 def _read(path) -> dict[str, dict[str, list]]:
@@ -40,26 +44,49 @@ def _read(path) -> dict[str, dict[str, list]]:
     return out
 
 
+def _plane_result(plane):
+    """A `run_sequence`-shaped result on the plane scene: the front-end's arrays of the visible
+    and thermal pairs, the true body poses as every trajectory, SPD covariances."""
+    from msjax.kinematics import Trajectory
+    from msjax.vio import vo_runner
+
+    n = len(plane.cameras["visible_left"].timestamps)
+    times = np.asarray(plane.cameras["visible_left"].timestamps, np.float64)
+    r_bv = np.asarray(plane.cameras["visible_left"].body_from_camera.rotation, np.float64)
+    # The rig moves by STEP per frame in visible_left's axes; the world is the body at frame 0.
+    truth = Trajectory(times, np.arange(n)[:, None] * (r_bv @ STEP)[None],
+                       np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)))  # fmt: skip
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((n, 6, 6))
+    cov = a @ np.swapaxes(a, 1, 2) * 1e-4 + 1e-6 * np.eye(6)
+    fronts = {m: vo_runner.frontend_arrays(plane, m, n, progress=False, workers=1)
+              for m in ("visible", "thermal")}  # fmt: skip
+    trajs = {"visible": {"vo": truth, "ekf": truth}, "union": {"vo": truth, "ekf": truth}}
+    return {"frames": n, "trajectories": trajs, "groundtruth": truth,
+            "details": {"frontend": fronts, "pose_covariance": {"visible": cov, "union": cov},
+                        "frontend_options": None}}  # fmt: skip
+
+
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
-    seq = synthetic.sequence("traj1-none-empty", duration=0.3, resolution=(320, 240),
-                             cache=False)  # fmt: skip
-    result = pipeline.run_sequence(seq, ["visible", "union"], progress=False, details=True)
+    from tests.vision import plane_sequence
+
+    seq = plane_sequence(frames=3, step=STEP)
+    result = _plane_result(seq)
     path = tmp_path_factory.mktemp("viewer") / "run.rrd"
     counts = viewer.write_recording(path, seq, result, images="png", table="the table")
     return seq, result, path, counts, _read(path)
 
 
-def test_recording_holds_the_run(recorded):
-    seq, result, path, counts, rec = recorded
+def _check_recording(seq, result, path, counts, rec, configs, methods, modalities, max_px):
+    """Every logged entity against the result it came from (module docstring)."""
     n = result["frames"]
     assert files.is_own_file(path)
-    assert rec["/summary"]["TextDocument:text"] == [["the table"]]
     gt = result["groundtruth"]
     np.testing.assert_allclose(rec["/world/groundtruth"]["LineStrips3D:strips"][0][0],
                                gt.positions, rtol=1e-6, atol=1e-6)  # fmt: skip
-    for config in ("visible", "union"):
-        for method in ("ins", "vo", "ekf"):
+    for config in configs:
+        for method in methods:
             traj = result["trajectories"][config][method]
             logged = rec[f"/world/{config}/{method}/position"]
             assert logged["frame"] == list(range(n))
@@ -76,21 +103,16 @@ def test_recording_holds_the_run(recorded):
             r = np.asarray(quaternion.to_matrix(xyzw[[3, 0, 1, 2]] / np.linalg.norm(xyzw)))
             np.testing.assert_allclose(r @ np.diag(half**2) @ r.T, cov[k][:3, :3],
                                        rtol=1e-4, atol=1e-5 * np.trace(cov[k][:3, :3]))
-    assert counts["ellipsoids"] == 2 * n and counts["frames"] == n
-
-
-def test_images_and_features_are_the_frontends(recorded):
-    seq, result, _, counts, rec = recorded
-    n = result["frames"]
+    assert counts["ellipsoids"] == len(configs) * n and counts["frames"] == n
     fronts = result["details"]["frontend"]
-    assert sorted(fronts) == ["thermal", "visible"]
-    assert counts["images"] == 2 * 2 * n
+    assert sorted(fronts) == sorted(modalities)
+    assert counts["images"] == 2 * len(modalities) * n
     tracked_total = 0
     for m, arrays in fronts.items():
         fe = vision.Frontend(seq.rig, m)
-        for side, image in zip(("left", "right"), fe.rectified(seq.frame(2, fe.cameras)),
+        for side, image in zip(("left", "right"), fe.rectified(seq.frame(n - 1, fe.cameras)),
                                strict=True):  # fmt: skip
-            blob = rec[f"/frontend/{m}/{side}"]["EncodedImage:blob"][2][0]
+            blob = rec[f"/frontend/{m}/{side}"]["EncodedImage:blob"][n - 1][0]
             decoded = cv2.imdecode(np.frombuffer(bytes(blob), np.uint8), cv2.IMREAD_UNCHANGED)
             np.testing.assert_array_equal(decoded, image)
         tracked = rec[f"/frontend/{m}/left/tracked"]
@@ -101,16 +123,14 @@ def test_images_and_features_are_the_frontends(recorded):
             assert len(matched["Points2D:positions"][k - 1]) == arrays.mask_right[k - 1].sum()
             tracked_total += int(arrays.mask[k - 1].sum())
     assert counts["tracked"] == tracked_total
-
-
-def test_stereo_points_reproject_onto_the_tracked_features(recorded):
-    seq, result, _, _, rec = recorded
-    gt = result["groundtruth"]
-    arrays = result["details"]["frontend"]["visible"]
+    # The stereo points, projected into frame k + 1 with the true pose, land on the features
+    # tracked there; a wrong transform (a missing T_bc, a transposed rotation) puts them tens
+    # of pixels off.
+    arrays = fronts["visible"]
     cam, bc = arrays.camera, arrays.body_from_camera
     errors = []
-    for k in range(1, result["frames"]):
-        world = np.asarray(rec["/world/visible/points/visible"]["Points3D:positions"][k - 1])
+    for k in range(1, n):
+        world = np.asarray(rec[f"/world/{configs[0]}/points/visible"]["Points3D:positions"][k - 1])
         r_wb = np.asarray(quaternion.to_matrix(np.asarray(gt.quaternions)[k]))
         body = (world - np.asarray(gt.positions)[k]) @ r_wb  # R_wb^T (p_w - t_wb)
         c = (body - np.asarray(bc.translation)) @ np.asarray(bc.rotation)
@@ -119,9 +139,27 @@ def test_stereo_points_reproject_onto_the_tracked_features(recorded):
         tracked = np.asarray(rec["/frontend/visible/left/tracked"]["Points2D:positions"][k - 1])
         errors.append(np.linalg.norm(uv - tracked, axis=1))
     errors = np.concatenate(errors)
-    # EKF pose (mm) + triangulation + tracking: most points within a pixel; a wrong transform
-    # (a missing T_bc or a transposed rotation) puts them tens of pixels off.
-    assert np.median(errors) < 1.0, np.percentile(errors, [50, 90])
+    assert np.median(errors) < max_px, np.percentile(errors, [50, 90])
+
+
+def test_recording_holds_the_run(recorded):
+    seq, result, path, counts, rec = recorded
+    assert rec["/summary"]["TextDocument:text"] == [["the table"]]
+    _check_recording(seq, result, path, counts, rec, ["visible", "union"], ["vo", "ekf"],
+                     ["visible", "thermal"], max_px=0.1)  # fmt: skip
+    assert "/world/union/points/thermal" in rec and "/world/visible/points/thermal" not in rec
+
+
+@pytest.mark.slow
+def test_recording_of_a_real_run(tmp_path):
+    # EKF pose (mm) + triangulation + tracking on the rendered world: median 0.18 px measured.
+    seq = synthetic.sequence("traj1-none-empty", duration=0.3, resolution=(320, 240),
+                             cache=False)  # fmt: skip
+    result = pipeline.run_sequence(seq, ["visible", "union"], progress=False, details=True)
+    path = tmp_path / "run.rrd"
+    counts = viewer.write_recording(path, seq, result, images="png")
+    _check_recording(seq, result, path, counts, _read(path), ["visible", "union"],
+                     ["ins", "vo", "ekf"], ["visible", "thermal"], max_px=1.0)  # fmt: skip
 
 
 def test_ellipsoid_axes_lie_on_the_quadric(rng):
