@@ -29,12 +29,13 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+import jax.numpy as jnp
 import numpy as np
 
 from msjax import files
 from msjax.data.sequence import Sequence
 from msjax.errors import InputError
-from msjax.geometry import quaternion
+from msjax.geometry import camera, quaternion, se3
 from msjax.vio import configs as camera_configs
 
 __all__ = ["ELLIPSOID_PROBABILITY", "ELLIPSOID_SCALE", "IMAGE_FORMATS", "available",
@@ -61,13 +62,13 @@ def available() -> bool:
 
 
 def ellipsoid(covariance: np.ndarray, scale: float = ELLIPSOID_SCALE):
-    """Half-axes (3,) and orientation (quaternion `[w, x, y, z]`) of the ellipsoid
-    `x^T C^-1 x = scale^2` of a 3x3 covariance: the eigenvalues' square roots times `scale`,
-    along the eigenvectors (made a proper rotation)."""
+    """Half-axes (..., 3) and orientations (quaternions `[w, x, y, z]`, (..., 4)) of the
+    ellipsoids `x^T C^-1 x = scale^2` of 3x3 covariances (..., 3, 3): the eigenvalues' square
+    roots times `scale`, along the eigenvectors (made proper rotations)."""
     c = np.asarray(covariance, np.float64)
-    values, vectors = np.linalg.eigh(0.5 * (c + c.T))
-    if np.linalg.det(vectors) < 0:
-        vectors[:, -1] = -vectors[:, -1]
+    values, vectors = np.linalg.eigh(0.5 * (c + np.swapaxes(c, -1, -2)))
+    flip = np.linalg.det(vectors) < 0
+    vectors[..., :, -1] = np.where(flip[..., None], -vectors[..., :, -1], vectors[..., :, -1])
     half = scale * np.sqrt(np.clip(values, 0.0, None))
     return half, np.asarray(quaternion.from_matrix(vectors))
 
@@ -76,8 +77,17 @@ def _xyzw(q_wxyz: np.ndarray) -> np.ndarray:
     return np.asarray(q_wxyz)[..., [1, 2, 3, 0]]
 
 
-def _rotation(q_wxyz: np.ndarray) -> np.ndarray:
-    return np.asarray(quaternion.to_matrix(np.asarray(q_wxyz, np.float64)))
+def _world_points(arrays: Any, source: Any) -> np.ndarray:
+    """(N-1, C, 3) each pair's stereo points (in the rectified camera at frame k) in the world,
+    through pose k of the trajectory `source` and the camera's `body_from_camera`."""
+    m = arrays.points.shape[0]
+    world_from_body = se3.Pose(quaternion.to_matrix(np.asarray(source.quaternions)[:m]),
+                               jnp.asarray(source.positions)[:m])  # fmt: skip
+    bc = arrays.body_from_camera
+    body_from_camera = se3.Pose(jnp.broadcast_to(jnp.asarray(bc.rotation), (m, 3, 3)),
+                                jnp.broadcast_to(jnp.asarray(bc.translation), (m, 3)))  # fmt: skip
+    world_from_camera = se3.compose(world_from_body, body_from_camera)
+    return np.asarray(se3.transform_points(world_from_camera, arrays.points))
 
 
 def _encoded(image: np.ndarray, images: str):
@@ -171,10 +181,18 @@ def write_recording(
                                     colors=[_COLORS.get(method, (128, 128, 128))]),
                     static=True)  # fmt: skip
 
-    # The modalities each configuration measures with (a composition: its parts).
+    # The modalities each configuration measures with (a composition: its parts), and
+    # everything per frame computed at once over the padded arrays (logged with their masks).
     uses = {c: [p.modality for p in camera_configs.get(c).slots] for c in trajectories}
     frontends = {m: vision.Frontend(seq.rig, str(camera_configs.get(m).frontend), options)
                  for m in fronts}  # fmt: skip
+    ellipsoids = {c: ellipsoid(covariances[c][:, :3, :3]) for c, trajs in trajectories.items()
+                  if c in covariances and "ekf" in trajs}  # fmt: skip
+    world_points = {(c, m): _world_points(fronts[m], _pose_source(trajs))
+                    for c, trajs in trajectories.items() for m in uses[c]
+                    if m in fronts and _pose_source(trajs) is not None}  # fmt: skip
+    # Where each tracked point was at frame k: its triangulated point projected there.
+    before = {m: np.asarray(camera.project(a.camera, a.points)) for m, a in fronts.items()}
     try:
         for k in range(n):
             rec.set_time("frame", sequence=k)
@@ -185,27 +203,20 @@ def write_recording(
                     rec.log(f"world/{config}/{method}/position",
                             rr.Points3D([p], colors=[_COLORS.get(method, (128, 128, 128))],
                                         radii=[0.05]))  # fmt: skip
-                if config in covariances and "ekf" in trajs:
-                    half, q = ellipsoid(covariances[config][k][:3, :3])
+                if config in ellipsoids:
+                    half, q = ellipsoids[config]
                     rec.log(f"world/{config}/ekf/covariance",
                             rr.Ellipsoids3D(centers=[np.asarray(trajs["ekf"].positions)[k]],
-                                            half_sizes=[half],
-                                            quaternions=[rr.Quaternion(xyzw=_xyzw(q))],
+                                            half_sizes=[half[k]],
+                                            quaternions=[rr.Quaternion(xyzw=_xyzw(q[k]))],
                                             colors=[_COLORS["ekf"]]))  # fmt: skip
                     counts["ellipsoids"] += 1
-                source = _pose_source(trajs)
                 for m in uses[config]:
-                    arrays = fronts.get(m)
-                    if k == 0 or arrays is None or source is None:
+                    if k == 0 or (config, m) not in world_points:
                         continue
-                    mask = np.asarray(arrays.mask[k - 1], bool)
-                    r_wb = _rotation(np.asarray(source.quaternions)[k - 1])
-                    t_wb = np.asarray(source.positions)[k - 1]
-                    bc = arrays.body_from_camera
-                    pts_c = np.asarray(arrays.points[k - 1])[mask]
-                    pts_b = pts_c @ np.asarray(bc.rotation).T + np.asarray(bc.translation)
+                    mask = np.asarray(fronts[m].mask[k - 1], bool)
                     rec.log(f"world/{config}/points/{m}",
-                            rr.Points3D(pts_b @ r_wb.T + t_wb, radii=[0.02]))  # fmt: skip
+                            rr.Points3D(world_points[config, m][k - 1][mask], radii=[0.02]))
                     counts["points"] += int(mask.sum())
             for m, arrays in fronts.items():
                 if images != "none":
@@ -219,14 +230,10 @@ def write_recording(
                 j = k - 1
                 mask = np.asarray(arrays.mask[j], bool)
                 mask_r = np.asarray(arrays.mask_right[j], bool)
-                cam = arrays.camera
-                pts = np.asarray(arrays.points[j])[mask]
-                before = np.stack([float(cam.fx) * pts[:, 0] / pts[:, 2] + float(cam.cx),
-                                   float(cam.fy) * pts[:, 1] / pts[:, 2] + float(cam.cy)], -1)
                 after = np.asarray(arrays.pixels[j])[mask]
                 rec.log(f"frontend/{m}/left/tracked", rr.Points2D(after, radii=[1.5]))
                 rec.log(f"frontend/{m}/left/tracks",
-                        rr.LineStrips2D(np.stack([before, after], 1)))  # fmt: skip
+                        rr.LineStrips2D(np.stack([before[m][j][mask], after], 1)))  # fmt: skip
                 rec.log(f"frontend/{m}/right/matched",
                         rr.Points2D(np.asarray(arrays.pixels_right[j])[mask_r], radii=[1.5]))
                 counts["tracked"] += int(mask.sum())

@@ -128,18 +128,24 @@ def _check_recording(seq, result, path, counts, rec, configs, methods, modalitie
     # of pixels off.
     arrays = fronts["visible"]
     cam, bc = arrays.camera, arrays.body_from_camera
-    errors = []
-    for k in range(1, n):
-        world = np.asarray(rec[f"/world/{configs[0]}/points/visible"]["Points3D:positions"][k - 1])
+    def pixels(world, k):  # world points seen from frame k with the true pose
         r_wb = np.asarray(quaternion.to_matrix(np.asarray(gt.quaternions)[k]))
         body = (world - np.asarray(gt.positions)[k]) @ r_wb  # R_wb^T (p_w - t_wb)
         c = (body - np.asarray(bc.translation)) @ np.asarray(bc.rotation)
-        uv = np.stack([float(cam.fx) * c[:, 0] / c[:, 2] + float(cam.cx),
-                       float(cam.fy) * c[:, 1] / c[:, 2] + float(cam.cy)], -1)  # fmt: skip
+        return np.stack([float(cam.fx) * c[:, 0] / c[:, 2] + float(cam.cx),
+                         float(cam.fy) * c[:, 1] / c[:, 2] + float(cam.cy)], -1)  # fmt: skip
+
+    errors, starts = [], []
+    for k in range(1, n):
+        world = np.asarray(rec[f"/world/{configs[0]}/points/visible"]["Points3D:positions"][k - 1])
         tracked = np.asarray(rec["/frontend/visible/left/tracked"]["Points2D:positions"][k - 1])
-        errors.append(np.linalg.norm(uv - tracked, axis=1))
-    errors = np.concatenate(errors)
-    assert np.median(errors) < max_px, np.percentile(errors, [50, 90])
+        errors.append(np.linalg.norm(pixels(world, k) - tracked, axis=1))
+        # Each track runs from the point's pixel at frame k - 1 to where it was tracked at k.
+        tracks = np.asarray(rec["/frontend/visible/left/tracks"]["LineStrips2D:strips"][k - 1])
+        np.testing.assert_array_equal(tracks[:, 1], tracked)
+        starts.append(np.linalg.norm(tracks[:, 0] - pixels(world, k - 1), axis=1))
+    for e in (np.concatenate(errors), np.concatenate(starts)):
+        assert np.median(e) < max_px, np.percentile(e, [50, 90])
 
 
 def test_recording_holds_the_run(recorded):
