@@ -283,9 +283,10 @@ class Frontend:
             config: one of `CONFIGS` (the front-end mode of a `msjax.vio.configs` entry).
             options: the `FrontendOptions` (None: the defaults).
             threads: 2 extracts the right image's corners on a second thread while the left
-                image's are extracted (OpenCV and numpy release the GIL: about 10 ms less per
-                640x480 visible frame on 2 cores), for latency (`vio.Estimator`); the output
-                is the same. 1 (default) where frames already run in parallel
+                image's are extracted (OpenCV and numpy release the GIL: the visible front-end
+                at 640x480 on 2 cores took 26.9 ms at p50 against 48.0 with one thread,
+                `benchmarks/online.py`), for latency (`vio.Estimator`); the output is the same.
+                1 (default) where frames already run in parallel
                 (`vio.vo_runner.frontend_outputs`).
             **overrides: fields of `FrontendOptions` replacing those of `options`
                 (`Frontend(seq, "visible", capacity=500)`).
