@@ -257,7 +257,15 @@ def load_pairs(recipe: Recipe, *, seed: int = 0) -> tuple[data.Pairs, data.Pairs
     return (data.concatenate([t for t, _ in parts]), data.concatenate([v for _, v in parts]))
 
 
-def run(
+def run(name: str, config: str = "small", **kwargs: Any) -> dict[str, Any]:
+    """Train registry model `name` through all its stages; the `msjax train` job.
+
+    The summary of `train` (its arguments and what the summary holds are documented there).
+    """
+    return train(name, config, **kwargs)[0]
+
+
+def train(
     name: str,
     config: str = "small",
     *,
@@ -269,8 +277,8 @@ def run(
     pairs: tuple[data.Pairs, data.Pairs] | None = None,
     data_seed: int = 0,
     recipe: Recipe | None = None,
-) -> dict[str, Any]:
-    """Train registry model `name` through all its stages; the `msjax train` job.
+) -> tuple[dict[str, Any], Any, Any]:
+    """Train registry model `name` through all its stages: `(summary, model, state)`.
 
     Args:
         name: a `REGISTRY` key ("flow", "deepvio", ..., "convnet").
@@ -287,7 +295,8 @@ def run(
         recipe: overrides `REGISTRY[name].recipes[config]`.
 
     Returns:
-        The summary (JSON-serialisable): model, config, steps, seed, initial_loss,
+        `(summary, model, state)`: the last stage's trained network and its state, and the
+        summary (JSON-serialisable): model, config, steps, seed, initial_loss,
         final_loss (of the last stage: means over its first / last tenth of steps, 1 to 10),
         validation (last stage's final metrics), baselines (pose models: the zero-motion and
         training-mean-motion errors on the same held-out pairs, `losses.motion_baselines`, and
@@ -355,7 +364,7 @@ def run(
         v = last_stage["validation"]
         baselines["beats_mean_motion"] = bool(v["pose_error_t"] < baselines["mean_motion_t"]
                                               and v["pose_error_r"] < baselines["mean_motion_r"])
-    return {
+    summary = {
         "model": name,
         "config": config,
         "steps": int(sum(s["steps"] for s in stages_out)),
@@ -375,6 +384,7 @@ def run(
             "learning_rate": recipe.learning_rate, "clip": recipe.clip,
         },
     }  # fmt: skip
+    return summary, res.model, res.state
 
 
 def _nbytes(aval: Any) -> int:

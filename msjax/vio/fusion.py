@@ -97,8 +97,8 @@ class FilterResult(NamedTuple):
 
     Attributes:
         trajectory: N poses at the frame times.
-        counts: measurement counts (given, used, gated, unusable, skipped per slot; IMU steps
-            skipped).
+        counts: measurement counts (given, used, gated, unusable, skipped, within_95 — NIS
+            inside the 95% chi-square bound — per slot; IMU steps skipped).
         outputs: the relative model's `graph.Estimate` or the absolute model's
             `eskf.RunOutputs` (two slots; padded with skipped rows and steps at the end).
         pose_covariance: (N, 6, 6) numpy covariance of the pose error `[δp, δθ]` at the
@@ -185,9 +185,15 @@ def run_filter(
         "gated": gated.sum(axis=0).tolist(),
         "unusable": (has & ~acc & ~gated).sum(axis=0).tolist(),
         "skipped": (~has).sum(axis=0).tolist(),
+        # Consistency: the measurements whose NIS is inside the 95% chi-square bound (6 dof);
+        # for a consistent covariance about 95% of `given`.
+        "within_95": (has & (nis <= _CHI2_95)).sum(axis=0).tolist(),
         "imu_steps_skipped": eskf.FilterStatus.counts(status)["imu_skipped"],
     }
     return FilterResult(Trajectory(fr.times, pos, quat), counts, outputs, pose_cov)
+
+
+_CHI2_95 = float(chi2_ppf(0.95, 6.0))
 
 
 def _ext(x, count, fill=0.0):
