@@ -39,9 +39,18 @@ ESTIMATED = ("ok", UNSCORED)
 """Statuses of an entry that is an estimate (scored, or computed without ground truth)."""
 
 
+def kind(method: str) -> str:
+    """"ins", "vo" or "ekf": what a result's method is (a learned method `M` is a VO, `M+ekf`
+    an EKF; `msjax.vio.pipeline.run_sequence(learned=...)`)."""
+    if method in METHODS:
+        return method
+    return "ekf" if method.endswith("+ekf") else "vo"
+
+
 def _measured(method: str, entry: Mapping[str, Any]) -> int | None:
     """VO measurements a VO entry made / an EKF entry accepted (None: no counts recorded)."""
     counts = entry.get("counts") or {}
+    method = kind(method)
     if method == "vo" and counts.get("slots") is not None:
         return sum(int(slot["measured"]) for slot in counts["slots"])
     if method == "ekf" and counts.get("used") is not None:
@@ -53,7 +62,7 @@ def entry_status(method: str, entry: Mapping[str, Any]) -> str:
     """The reported status of one method's entry: the pipeline's, or `NO_MEASUREMENTS` for an
     estimated (`ESTIMATED`) VO or EKF entry whose counts show that it used no measurement."""
     status = entry["status"]
-    if status in ESTIMATED and method in ("vo", "ekf") and _measured(method, entry) == 0:
+    if status in ESTIMATED and kind(method) in ("vo", "ekf") and _measured(method, entry) == 0:
         return NO_MEASUREMENTS
     return status
 
@@ -108,20 +117,25 @@ def format_table(result: Mapping[str, Any]) -> str:
     """One text table: rows configuration x method; ATE RMSE, RPE, drift %, VO pairs used, status.
 
     "VO used" is, per modality, how many frame pairs gave a VO measurement out of all pairs
-    (the EKF row repeats its configuration's VO count, "-" when the EKF is absent; gating is in
-    the JSON counts). After the table, when `result["timing"]` has them, one line of the VO's
-    frame pairs per second (front-end + back-end, `run_sequence`'s `frames_per_second`) per
-    configuration.
+    (the EKF row repeats its configuration's VO count, a learned method's `M+ekf` row its `M`
+    row's count, "-" when the EKF is absent; gating is in the JSON counts). Rows follow the
+    result's methods: ins, vo, ekf, then the learned methods' `M` and `M+ekf`. After the
+    table, when `result["timing"]` has them, one line of the VO's frame pairs per second
+    (front-end + back-end, `run_sequence`'s `frames_per_second`) per configuration.
     """
     head = ("config", "method", "ATE rmse (m)", "RPE (m/frame)", "RPE (deg/frame)", "drift %",
             "VO used", "status")  # fmt: skip
     rows = []
     for config, by_method in result["results"].items():
-        for method in METHODS:
+        order = [m for m in METHODS if m in by_method] + [m for m in by_method
+                                                          if m not in METHODS]  # fmt: skip
+        for method in order:
             r = by_method[method]
             rpe = r.get("rpe") or {}
             absent = r["status"] in (ABSENT_NO_IMU, ABSENT_NO_START)
-            used = "-" if method == "ins" or absent else _used(by_method["vo"])
+            source = method.removesuffix("+ekf") if method.endswith("+ekf") else (
+                "vo" if method == "ekf" else method)  # the row whose VO counts it shows
+            used = "-" if method == "ins" or absent else _used(by_method.get(source, {}))
             rows.append((
                 config, method, _cell(r["ate"] and r["ate"]["rmse"], ".4f"),
                 _cell(rpe.get("translation", {}).get("rmse"), ".5f"),
@@ -210,14 +224,14 @@ def write_outputs(result: Mapping[str, Any], out_dir, *, json_path=None):
             tum_out(f"{config}_ins", trajs["ins"])  # each configuration's own start
         elif "ins" in trajs and not any(p.endswith("ins.tum") for p in written):
             tum_out("ins", trajs["ins"])
-        for method in ("vo", "ekf"):
-            if method in trajs:
+        for method in trajs:  # vo, ekf and the learned methods' M, M+ekf
+            if method != "ins":
                 tum_out(f"{config}_{method}", trajs[method])
         if "ekf" in trajs:
             ekfs[f"{config} ekf"] = trajs["ekf"]
         if "vo" in trajs:
             vos[f"{config} vo"] = trajs["vo"]
-        ests = {m: trajs[m] for m in METHODS if m in trajs}
+        ests = dict(trajs)
         if not ests:
             continue
         plot_out(os.path.join(out_dir, f"{config}_top_view.png"), plots.plot_top_view,

@@ -120,6 +120,7 @@ from msjax.vision.frontend import FrontendOptions, FrontendStatus
 __all__ = [
     "ABSENT_NO_IMU", "ABSENT_NO_START", "CONFIGS", "FRONTEND_OPTIONS", "IMU_BUCKET", "METHODS",
     "MODELS", "SLOTS", "TIME_TOLERANCE", "UNSCORED", "VO_OPTIONS", "FilterResult", "Frames",
+    "LEARNED_CONFIG",
     "available_configs", "evaluate", "frame_times", "integrate_ins", "prepare", "run_filter",
     "run_sequence", "scale_measurements",
 ]  # fmt: skip
@@ -128,6 +129,8 @@ CONFIGS = tuple(camera_configs.CONFIGS)
 """Names of the camera configurations (`msjax.vio.configs`, DESIGN.md §7); "union" fuses the
 visible and thermal VO in the EKF."""
 METHODS = ("ins", "vo", "ekf")
+LEARNED_CONFIG = "multispectral"
+"""The configuration whose results hold the learned methods' rows (`msjax.vio.learned.CONFIG`)."""
 
 
 FRONTEND_OPTIONS: dict[str, FrontendOptions] = {
@@ -200,6 +203,36 @@ def _self_initialized(fr: Frames, vo_poses: se3.Pose, motions) -> tuple[Frames |
     return fr._replace(start=found.nominal), turned, found.as_dict()
 
 
+def _learned_rows(name, method, seq, run_frames, start, groundtruth, model, params, results,
+                  trajectories) -> dict[str, float]:  # fmt: skip
+    """Add a learned method's `name` (chained) and `name+ekf` entries (`run_sequence`); returns
+    the seconds of its network and its EKF (`{name}_network_s`, `{name}_ekf_s`)."""
+    from msjax.vio import learned as learned_methods  # the networks load only when asked for
+
+    fused = f"{name}+ekf"
+    if run_frames is None:  # no IMU (or no start): the networks take the IMU window
+        reason = ABSENT_NO_IMU if seq.imu is None else ABSENT_NO_START
+        results[name], results[fused] = absent_entry(reason), absent_entry(reason)
+        return {}
+    try:
+        t0 = time.perf_counter()
+        vm = learned_methods.measurements(method, seq, run_frames)
+        t1 = time.perf_counter()
+        poses = compose_trajectory(start, fill_constant_velocity(vm.z, vm.ok))
+        traj = Trajectory(run_frames.times, np.asarray(poses.translation),
+                          np.asarray(quaternion.from_matrix(poses.rotation)))  # fmt: skip
+        trajectories[name] = traj
+        results[name] = {**score(groundtruth, traj), "counts": _vo_counts([vm])}
+        filt = run_filter(run_frames, [vm], model=model, params=params)
+        trajectories[fused] = filt.trajectory
+        results[fused] = {**score(groundtruth, filt.trajectory), "counts": filt.counts}
+        return {f"{name}_network_s": t1 - t0, f"{name}_ekf_s": time.perf_counter() - t1}
+    except Exception as e:  # a learned method failing must not take the others with it (§15)
+        failed = failed_entry(f"{type(e).__name__}: {e}")
+        results[name], results[fused] = failed, dict(failed)
+        return {}
+
+
 def run_sequence(
     seq: Sequence,
     configs: Iterable[str | CameraConfig] = CONFIGS,
@@ -215,6 +248,7 @@ def run_sequence(
     measure: Callable[[str], VisualMeasurements] | None = None,
     workers: int | None = None,
     details: bool = False,
+    learned: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """INS, VO and EKF for each configuration, scored against the ground truth.
 
@@ -240,6 +274,12 @@ def run_sequence(
             "pose_covariance": {config: (N, 6, 6) EKF pose covariance at the frames},
             "frontend_options": the front-end options used}` (no front-end arrays with
             `measure`).
+        learned: learned methods `{name: msjax.vio.learned.LearnedOdometry}` (e.g.
+            `{"deepvio": ...}`); each adds the rows `name` (its motions chained from the start,
+            as the VO) and `name+ekf` (its motions and covariances as the EKF's measurements,
+            no stereo VO) to the configuration `msjax.vio.learned.CONFIG` ("multispectral",
+            whose cameras it reads), which must be among `configs`. Without an IMU both are
+            `ABSENT_NO_IMU` (the networks take the IMU window).
 
     Returns:
         `{"sequence", "seed", "frames", "results": {config: {"ins"|"vo"|"ekf": {"ate",
@@ -258,6 +298,9 @@ def run_sequence(
         that cannot be decoded) its one-line message is also in `input_errors`.
     """
     chosen = tuple(camera_configs.get(c) for c in configs)
+    if learned and LEARNED_CONFIG not in [c.name for c in chosen]:
+        raise ValueError(f"the learned methods ({', '.join(learned)}) join the "
+                         f"{LEARNED_CONFIG!r} configuration; include it in configs")  # fmt: skip
     first = camera_configs.VISIBLE if "visible" in seq.stereo_pairs else chosen[0]
     reference = first.reference_camera(seq)
     source = str(seq.metadata.get("source", ""))
@@ -358,13 +401,19 @@ def run_sequence(
                 "vo": {**score(groundtruth, vo_traj), "counts": _vo_counts(slots)},
                 "ekf": ekf_entry,
             }
+            extra: dict[str, float] = {}
+            if learned and config == LEARNED_CONFIG:
+                for name, method in learned.items():
+                    extra.update(_learned_rows(name, method, seq, run_frames, start,
+                                               groundtruth, model, params, results[config],
+                                               trajectories[config]))  # fmt: skip
             if init is not None:
                 inits[config] = init
             timing[config] = {
                 "frontend_s": sum(s.timing.get("frontend_s", 0.0) for s in slots),
                 "backend_s": sum(s.timing.get("backend_s", 0.0) for s in slots),
                 "measure_wall_s": t1 - t0, "vo_chain_s": t2 - t1, "ekf_s": t3 - t2,
-                "frames_per_second": _frames_per_second(n - 1, slots),
+                "frames_per_second": _frames_per_second(n - 1, slots), **extra,
             }  # fmt: skip
         except Exception as e:  # one configuration failing must not stop the others (§15)
             message = f"{type(e).__name__}: {e}"
@@ -372,6 +421,10 @@ def run_sequence(
                 input_errors[config] = " ".join(str(e).split())
             failed = failed_entry(message)
             results[config] = {"ins": ins_entry, "vo": failed, "ekf": dict(failed)}
+            if learned and config == LEARNED_CONFIG:
+                for name in learned:  # never measured: said, not silently missing
+                    results[config][name] = dict(failed)
+                    results[config][f"{name}+ekf"] = dict(failed)
     out: dict[str, Any] = {
         "sequence": seq.name,
         "seed": int(seed),
