@@ -226,6 +226,18 @@ def build_parser() -> argparse.ArgumentParser:
         "gate), a file of msjax.vio.params.save, e.g. the params.eqx of an earlier run "
         "(default: the preset of the data's IMU)",
     )  # fmt: skip
+    p.add_argument(
+        "--method", action="append", default=None, metavar="NAMES",
+        help="methods, comma-separated or repeated: classical (INS, stereo VO, EKF; always "
+        "run) and the learned deepvio (its chained motions and the EKF fed with them, in the "
+        "multispectral rows; weights from --weights, else the cache, else trained once on the "
+        "synthetic trajectories 1-3, a few minutes)",
+    )  # fmt: skip
+    p.add_argument(
+        "--weights", default=None, metavar="FILE",
+        help="the learned method's weights (a file msjax run --method or msjax train wrote) "
+        "instead of the cached ones",
+    )  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 

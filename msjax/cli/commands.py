@@ -192,6 +192,42 @@ def _params_line(path: str | None, params: Any, seq: Any) -> str:
     return f"filter parameters: {path}{noise}"
 
 
+def _method_list(values: list[str] | None) -> list[str]:
+    """The learned methods of `--method` (classical is always run), checked before any work.
+
+    Raises:
+        InputError: an unknown method (one line naming the valid ones).
+    """
+    from msjax.vio import learned
+
+    names: list[str] = []
+    for v in values or ():
+        for name in (m.strip() for m in v.split(",")):
+            if not name or name == "classical":
+                continue
+            if name not in learned.METHODS:
+                raise InputError(f"unknown --method {name!r}; valid: classical, "
+                                 f"{', '.join(learned.METHODS)}")  # fmt: skip
+            if name not in names:
+                names.append(name)
+    return names
+
+
+def _learned_methods(args: argparse.Namespace, names: list[str], quiet: bool) -> dict[str, Any]:
+    """The learned methods' weights: `--weights`, the cache, or trained now (said)."""
+    if not names:
+        return {}
+    from msjax.studies import learned as learned_study
+
+    out = {}
+    for name in names:
+        method, source = learned_study.load_or_train(name, weights=args.weights,
+                                                     progress=not quiet)  # fmt: skip
+        print(f"{name}: weights {source}")
+        out[name] = method
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     from msjax import files
     from msjax.data import euroc, kitti, synthetic
@@ -214,9 +250,20 @@ def run(args: argparse.Namespace) -> int:
         if bag is None and getattr(args, flag[2:], None) is not None:
             raise InputError(f"{flag} is for --bag runs; give --bag PATH or leave {flag} out")
     params = load_params(args.params)
+    learned_names = _method_list(getattr(args, "method", None))
+    weights = getattr(args, "weights", None)
+    if weights is not None:
+        if len(learned_names) != 1:
+            raise InputError("--weights is the weights of one learned --method (e.g. --method "
+                             f"deepvio); got {len(learned_names)} learned methods")  # fmt: skip
+        if not os.path.isfile(weights):
+            raise InputError(f"--weights {weights}: no such file")
+    if learned_names and configs is not None and pipeline.LEARNED_CONFIG not in configs:
+        raise InputError(f"--method {','.join(learned_names)}: the learned methods' rows join "
+                         f"the {pipeline.LEARNED_CONFIG} configuration; add it to --config")
     # Outputs are checked before the work: a long run never ends with an error about them.
     inputs = [args.euroc, args.kitti, args.params, bag, getattr(args, "calib", None),
-              getattr(args, "imu", None)]  # fmt: skip
+              getattr(args, "imu", None), weights]  # fmt: skip
     files.check_output_dir(args.out, command="run", overwrite=args.overwrite, inputs=inputs)
     if args.json is not None:
         files.check_output_file(args.json, what="--json", overwrite=args.overwrite,
@@ -267,11 +314,20 @@ def run(args: argparse.Namespace) -> int:
     if params is not None and seq.imu is None:
         raise InputError(f"--params {args.params}: sequence {seq.name!r} has no IMU, so no "
                          "filter runs (VO only); leave --params out")  # fmt: skip
+    if learned_names and pipeline.LEARNED_CONFIG not in configs:
+        raise InputError(f"--method {','.join(learned_names)}: sequence {seq.name!r} has no "
+                         f"{pipeline.LEARNED_CONFIG} cameras (left visible and left thermal), "
+                         "which the learned methods read")  # fmt: skip
+    if learned_names and seq.imu is None:
+        raise InputError(f"--method {','.join(learned_names)}: sequence {seq.name!r} has no "
+                         "IMU, and the learned methods take its samples between the frames")
     _persistent_compilation_cache()
+    learned = _learned_methods(args, learned_names, args.quiet)
     # Every source `msjax run` reads has an IMU preset or no IMU (`params.PRESETS`).
     result = pipeline.run_sequence(
         seq, configs, frames=args.frames, seed=args.seed, progress=not args.quiet,
         model=args.model, workers=args.workers, params=params, details=recording is not None,
+        learned=learned or None,
     )  # fmt: skip
     if bag is not None:  # the bag's time policy and the IMU samples put at frame times
         result["input"] = {"bag": seq.metadata.get("bag", {}),
