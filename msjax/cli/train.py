@@ -39,6 +39,8 @@ import os
 import pathlib
 from typing import Any
 
+import numpy as np
+
 from msjax.errors import InputError
 
 _MAIN_METRIC = ("pose_error_t", "epe", "epe_visible", "loss", "ssim_loss", "pose")
@@ -162,6 +164,24 @@ def _mem_available() -> int | None:
     return None
 
 
+def _write_method(args, recipe, out: pathlib.Path, model, state, summary) -> None:
+    """For a model `msjax run --method` runs: its weights with a covariance head fitted by
+    NLL on the held-out pairs, as `out/method.eqx` (`msjax run --method M --weights FILE`)."""
+    from msjax.nets import registry
+    from msjax.vio import learned
+
+    if args.model not in learned.METHODS:
+        return
+    valid = registry.load_pairs(recipe, seed=args.data_seed)[1]
+    method = learned.new(args.model, args.config, recipe.resolution, model, state)
+    inputs = learned.Inputs(*(np.asarray(x, np.float32)
+                              for x in (valid.visible, valid.thermal, valid.imu)))  # fmt: skip
+    method, fit = learned.fit_covariance(method, inputs, np.asarray(valid.pose))
+    path = learned.save(out / "method.eqx", method, {"summary": summary, "covariance": fit})
+    print(f"wrote {path}, its weights with a covariance head fitted on the held-out pairs: "
+          f"msjax run --method {args.model} --weights {path}")
+
+
 def run_command(args: argparse.Namespace) -> int:
     """Run `msjax train` from parsed arguments; prints the summary; returns the exit code."""
     from msjax import files
@@ -218,9 +238,11 @@ def run_command(args: argparse.Namespace) -> int:
             )
     files.prepare_output_dir(out, command="train", overwrite=adopt, keep=keep)
     try:
-        summary = registry.run(args.model, args.config, steps=args.steps, seed=args.seed,
-                               out=out, resume=args.resume, progress=not args.quiet,
-                               data_seed=args.data_seed, recipe=recipe)  # fmt: skip
+        summary, model, state = registry.train(
+            args.model, args.config, steps=args.steps, seed=args.seed, out=out,
+            resume=args.resume, progress=not args.quiet, data_seed=args.data_seed,
+            recipe=recipe,
+        )  # fmt: skip
     except ModuleNotFoundError as e:
         raise InputError(f"{args.model}: needs a package that is not installed ({e})") from e
     except ValueError as e:
@@ -235,6 +257,8 @@ def run_command(args: argparse.Namespace) -> int:
         files.atomic_write(args.json, text)
     print(format_summary(summary))
     print(f"wrote {out / 'summary.json'} and {len(summary['stages'])} checkpoint(s) to {out}")
+    if summary["status"] == "successful":
+        _write_method(args, recipe, out, model, state, summary)
     if summary["status"] != "successful":
         print(f"msjax train: {summary['message']}")
         return 1

@@ -160,3 +160,9 @@ def test_deepvio_small_from_the_command_line(tmp_path):
     assert summary["steps"] == 4 and np.isfinite(summary["final_loss"])
     assert "deepvio flow" in proc.stderr and "deepvio joint" in proc.stderr  # tqdm bars
     assert "joint" in proc.stdout and "pose_error_t" in proc.stdout
+    # The weights `msjax run --method deepvio --weights FILE` takes, with a fitted head.
+    from msjax.vio import learned
+
+    method, meta = learned.load(out / "method.eqx")
+    assert method.name == "deepvio" and f"--weights {out / 'method.eqx'}" in proc.stdout
+    assert np.all(np.isfinite(np.asarray(method.head_bias))) and meta["covariance"]["pairs"] > 0
