@@ -15,7 +15,7 @@ methods, and reports on the same frame pairs:
 
     python benchmarks/learned.py [--duration 4] [--weights FILE] [--quick]
 
-Writes `benchmarks/results/learned.json` (`--quick`: `learned_quick.json`, two sequences).
+Writes `benchmarks/results/learned.json` (`--quick`: `learned.quick.json`, two sequences).
 """
 
 import argparse
@@ -150,7 +150,7 @@ def main(argv=None) -> int:
         "command": "python benchmarks/learned.py" + (" --quick" if args.quick else ""),
     }  # fmt: skip
     os.makedirs(RESULTS, exist_ok=True)
-    path = os.path.join(RESULTS, "learned_quick.json" if args.quick else "learned.json")
+    path = os.path.join(RESULTS, "learned.quick.json" if args.quick else "learned.json")
     with open(path, "w") as fh:
         json.dump(out, fh, indent=1)
     print(f"wrote {path}")
