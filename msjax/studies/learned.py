@@ -25,18 +25,24 @@ import hashlib
 import json
 import pathlib
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
 
 from msjax import files
 from msjax.data import synthetic
 from msjax.errors import InputError
+from msjax.geometry.alignment import umeyama
 from msjax.nets import data as net_data
 from msjax.nets import registry
 from msjax.nets.registry import Recipe
-from msjax.vio import learned
-from msjax.vio.learned import LearnedOdometry
+from msjax.vio import graph, learned
+from msjax.vio import params as vio_params
+from msjax.vio.frames import initial_nominal, prepare
+from msjax.vio.learned import Heads, LearnedOdometry
 
 __all__ = [
     "CALIBRATION_SEQUENCES",
@@ -46,6 +52,10 @@ __all__ = [
     "TEST_SEQUENCES",
     "TRAIN_SEQUENCES",
     "VERSION",
+    "FilterRuns",
+    "filter_ate",
+    "filter_runs",
+    "fine_tune",
     "load_or_train",
     "train",
     "weights_path",
@@ -160,3 +170,115 @@ def load_or_train(
         return method, "trained (not cached)"
     learned.save(path, method, {"summary": summary})
     return method, str(path)
+
+
+# --------------------------------------------------------------------------- through the filter
+
+
+class FilterRuns(NamedTuple):
+    """Sequences of equal length stacked for `filter_ate` (numpy; leading axis the sequence).
+
+    Attributes: `hidden` (B, P, D) the network's `learned.penultimate` activations, `imu` (B,
+    P, m, 6) its IMU windows, `dt`, `gyro`, `accel` the filter's IMU steps, `steps` (B, P) the
+    step reaching each frame, `nominal0` the start (ground truth at frame 0, zero biases),
+    `groundtruth` (B, P + 1, 3) positions at the frames; `names` the sequences.
+    """
+
+    hidden: np.ndarray
+    imu: np.ndarray
+    dt: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+    steps: np.ndarray
+    nominal0: Any
+    groundtruth: np.ndarray
+    names: tuple[str, ...]
+
+
+def filter_runs(method: LearnedOdometry, names: tuple[str, ...], *, seed: int = 0,
+                duration: float = 4.0) -> FilterRuns:  # fmt: skip
+    """The `FilterRuns` of synthetic sequences rendered at the network's resolution."""
+    rows = []
+    for name in names:
+        seq = synthetic.sequence(name, seed=seed, duration=duration,
+                                 resolution=method.resolution)  # fmt: skip
+        fr = prepare(seq, learned.CAMERAS[0])
+        inputs = learned.network_inputs(seq, fr, method.resolution)
+        local = fr.imu_index - fr.imu_index[0]
+        assert fr.groundtruth is not None
+        rows.append((learned.penultimate(method, inputs), inputs.imu, np.diff(fr.imu_times),
+                     fr.gyro[:-1], fr.accel[:-1], local[1:] - 1, initial_nominal(fr),
+                     np.asarray(fr.groundtruth.positions)))  # fmt: skip
+    stacked = [np.stack(x) if i != 6 else jax.tree.map(lambda *a: np.stack(a), *x)
+               for i, x in enumerate(zip(*rows, strict=True))]  # fmt: skip
+    hidden, imu, dt, gyro, accel, steps, nominal0, gt = stacked
+    return FilterRuns(hidden, imu, dt, gyro, accel, steps, nominal0, gt, tuple(names))
+
+
+def _params() -> vio_params.VioParams:
+    # The synthetic IMU's preset; the covariances as the heads give them (no VO scale).
+    return vio_params.for_source("msjax.data.synthetic").replace(
+        vo_variance_scale=np.ones(len(vio_params.MODALITIES)))
+
+
+def filter_ate(h: Heads, runs: FilterRuns, output_scale: float,
+               params: vio_params.VioParams) -> jax.Array:  # fmt: skip
+    """(B,) ATE RMSE (m, SE(3)-aligned) of the EKF fed with the heads' motions and
+    covariances, per sequence; differentiable in `h` (`graph.fuse`, one `vmap`)."""
+    dtype = jnp.asarray(runs.dt).dtype
+    h = Heads(*(jnp.asarray(x) for x in h))
+
+    def one(hidden, imu, dt, gyro, accel, steps, nominal0, gt):
+        z, cov = learned.head_motions(h, hidden.astype(dtype), imu, output_scale)
+        p = z.shape[0]
+        meas = graph.Measurements(z[:, None], cov[:, None],
+                                  jnp.zeros((p, 1, graph.noise.NUM_FEATURES), dtype),
+                                  jnp.ones((p, 1), bool))  # fmt: skip
+        est = graph.fuse(params, dt, gyro, accel, steps, nominal0, meas, ("visible",))
+        fit = umeyama(est.positions, gt, with_scale=False)
+        aligned = est.positions @ fit.rotation.T + fit.translation[None]
+        return jnp.sqrt(jnp.mean(jnp.sum((aligned - gt) ** 2, axis=-1)))
+
+    return jax.vmap(one)(jnp.asarray(runs.hidden), jnp.asarray(runs.imu), jnp.asarray(runs.dt),
+                         jnp.asarray(runs.gyro), jnp.asarray(runs.accel),
+                         jnp.asarray(runs.steps), runs.nominal0,
+                         jnp.asarray(runs.groundtruth))  # fmt: skip
+
+
+def fine_tune(
+    method: LearnedOdometry,
+    runs: FilterRuns,
+    *,
+    steps: int = 40,
+    learning_rate: float = 1e-3,
+) -> tuple[LearnedOdometry, list[float]]:
+    """The method with its motion and covariance heads fine-tuned through the EKF (item 4 of
+    issue 17): Adam on the mean log ATE of `filter_ate` over `runs` (the geometric mean of the
+    sequences' ATE), the network below the heads frozen. Returns the method with the heads of
+    the lowest loss seen (gating makes the loss piecewise: at 3e-3 a run left its best point
+    for a plateau where every measurement was gated) and the loss per step (before each
+    update)."""
+    params = _params()
+    scale = float(method.model.output_scale)
+    h0 = Heads(*(jnp.asarray(x, runs.dt.dtype) for x in learned.heads(method)))
+    opt = optax.adam(learning_rate)
+
+    def loss(h):
+        return jnp.mean(jnp.log(filter_ate(h, runs, scale, params)))
+
+    @jax.jit
+    def step(h, state):
+        value, grad = jax.value_and_grad(loss)(h)
+        updates, state = opt.update(grad, state, h)
+        return optax.apply_updates(h, updates), state, value
+
+    h, history, best = h0, [], (np.inf, h0)
+    with jax.numpy_dtype_promotion("standard"):  # optax's Adam is not strict-clean
+        state = opt.init(h)
+        for _ in range(int(steps)):
+            new, state, value = step(h, state)
+            history.append(float(value))
+            if float(value) < best[0]:  # `value` is the loss of `h`, before this update
+                best = (float(value), h)
+            h = new
+    return learned.with_heads(method, best[1]), history

@@ -39,7 +39,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from msjax.data.sequence import Sequence
 from msjax.errors import InputError
-from msjax.nets import checkpoint
+from msjax.nets import checkpoint, layers
 from msjax.vio.body_motion import VisualMeasurements, from_body_motions
 from msjax.vio.frames import Frames
 from msjax.vision import thermal as thermal_norm
@@ -52,8 +52,13 @@ __all__ = [
     "METHODS",
     "Inputs",
     "LearnedOdometry",
+    "Heads",
     "covariance",
     "covariance_features",
+    "head_motions",
+    "heads",
+    "penultimate",
+    "with_heads",
     "fit_covariance",
     "load",
     "measurements",
@@ -274,6 +279,62 @@ def measurements(method: LearnedOdometry, seq: Sequence, fr: Frames) -> VisualMe
     vm = from_body_motions(np.where(ok[:, None], motion, 0.0),
                            np.where(ok[:, None, None], cov, np.eye(6)), ok)  # fmt: skip
     return vm
+
+
+# --------------------------------------------------------------------------- through the filter
+
+
+def penultimate(method: LearnedOdometry, inputs: Inputs) -> Float[np.ndarray, "n d"]:
+    """The pose head's last hidden activations of every pair (inference mode; numpy): what
+    its output layer, the motion head, maps to the motion (`with_heads`)."""
+    net, state = method.model, method.state
+
+    def one(v, t, m):
+        flows = net.flows(v, t, state)
+        coarse, _ = net.motion_removal(flows, state, inference=True)
+        fine, _ = net.super_resolution(coarse, state, inference=True)
+        enc, _ = net.imu_encoder(m, state, inference=True)
+        y = jnp.concatenate([fine.reshape(-1), enc])
+        for layer in net.head.layers[:-1]:
+            y = layers.leaky_relu(layer(y))  # dropout is the identity in inference
+        return y
+
+    f = eqx.filter_jit(jax.vmap(one))
+    return np.concatenate([np.asarray(f(*(jnp.asarray(a[i:i + BATCH]) for a in inputs)))
+                           for i in range(0, inputs.imu.shape[0], BATCH)])  # fmt: skip
+
+
+class Heads(NamedTuple):
+    """The trainable ends of a method: the motion head (the pose head's output layer) and the
+    covariance head. `motion = (weight h + bias) output_scale` of the `penultimate` h."""
+
+    weight: Array
+    bias: Array
+    cov_weight: Array
+    cov_bias: Array
+
+
+def heads(method: LearnedOdometry) -> Heads:
+    """The method's current `Heads`."""
+    last = method.model.head.layers[-1]
+    return Heads(last.weight, last.bias, method.head_weight, method.head_bias)
+
+
+def with_heads(method: LearnedOdometry, h: Heads) -> LearnedOdometry:
+    """`method` with the heads `h` (float32, as the network stores them)."""
+    h = Heads(*(jnp.asarray(x, jnp.float32) for x in h))
+    out = eqx.tree_at(lambda m: (m.model.head.layers[-1].weight, m.model.head.layers[-1].bias),
+                      method, (h.weight, h.bias))  # fmt: skip
+    return eqx.tree_at(lambda m: (m.head_weight, m.head_bias), out, (h.cov_weight, h.cov_bias))
+
+
+def head_motions(h: Heads, hidden: Array, imu: Array, output_scale: float) -> tuple[Array, Array]:
+    """The motions and diagonal covariances the heads give the activations `hidden` (jnp;
+    differentiable in `h`)."""
+    dtype = hidden.dtype
+    motion = (hidden @ h.weight.T.astype(dtype) + h.bias.astype(dtype)[None, :]) * output_scale
+    s = log_variance(h.cov_weight, h.cov_bias, covariance_features(motion, imu.astype(dtype)))
+    return motion, jax.vmap(jnp.diag)(jnp.exp(s))
 
 
 # --------------------------------------------------------------------------- files

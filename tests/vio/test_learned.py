@@ -23,6 +23,7 @@ from msjax.studies import learned as learned_study
 from msjax.studies import report
 from msjax.vio import learned, visual
 from msjax.vio import pipeline as pl
+from msjax.vio.frames import initial_nominal
 
 RES = (32, 24)
 
@@ -185,3 +186,32 @@ def test_run_method_deepvio_trains_on_first_use(tmp_path, capsys, monkeypatch):
     assert cli.main([*argv, "--overwrite"]) == 0
     again = capsys.readouterr().out
     assert "training" not in again and f"deepvio: weights {path}" in again
+
+
+@pytest.mark.slow
+def test_fine_tuning_through_the_filter_lowers_the_trajectory_error(tiny):
+    """`fine_tune` on a run whose motion head is 30% too long: the gradient through the EKF
+    (`filter_ate`, `graph.fuse`) pulls it back, and the true heads give a near-exact path."""
+    fr = pl.prepare(tiny, "visible_left")
+    r = np.asarray(quaternion.to_matrix(fr.groundtruth.quaternions))
+    p = np.asarray(fr.groundtruth.positions)
+    true = np.concatenate([np.einsum("mji,mj->mi", r[:-1], p[1:] - p[:-1]),
+                           np.asarray(so3.log(np.swapaxes(r[:-1], -1, -2) @ r[1:]))], 1)
+    hidden = np.concatenate([true / 0.1, np.zeros_like(true)], 1)  # D = 12, the small head's
+    local = fr.imu_index - fr.imu_index[0]
+    imu = learned.network_inputs(tiny, fr, RES).imu
+    runs = learned_study.FilterRuns(
+        hidden[None], imu[None], np.diff(fr.imu_times)[None], fr.gyro[None, :-1],
+        fr.accel[None, :-1], (local[1:] - 1)[None],
+        jax.tree.map(lambda a: np.asarray(a)[None], initial_nominal(fr)),
+        p[None], ("tiny",))  # fmt: skip
+    # σ = 1 cm and 10 mrad per pair: the 30% long motions (about 1.5 cm) pass the gate.
+    exact = learned.Heads(np.eye(6, 12), np.zeros(6), np.zeros((6, 3)), np.full(6, np.log(1e-4)))
+    params = learned_study._params()
+    assert float(learned_study.filter_ate(exact, runs, 0.1, params)[0]) < 5e-3
+    method = learned.with_heads(learned.new("deepvio", "small", RES),
+                                exact._replace(weight=1.3 * np.eye(6, 12)))  # fmt: skip
+    tuned, history = learned_study.fine_tune(method, runs, steps=15, learning_rate=0.01)
+    assert np.all(np.isfinite(history)) and min(history) < history[0] - 0.2
+    after = learned_study.filter_ate(learned.heads(tuned), runs, 0.1, params)[0]
+    assert np.log(float(after)) == pytest.approx(min(history), abs=1e-3)  # the best heads
