@@ -87,7 +87,10 @@ def _first(tree):
     return jax.tree.map(lambda a: a[0], tree)
 
 
-@pytest.mark.parametrize("stereo", [False, True], ids=["mono", "stereo"])
+@pytest.mark.parametrize(
+    # The mono problem compiles its own BA (27 s): slow pass; the stereo one stays by default.
+    "stereo", [pytest.param(False, marks=pytest.mark.slow), True], ids=["mono", "stereo"],
+)
 def test_recovery_and_calibrated_covariance(stereo):
     pw, obs = _observations(stereo, DRAWS, seed=1)
     mask = np.ones((DRAWS, N), bool)

@@ -93,12 +93,14 @@ def final_errors(fine):
     # orders, and RK4's is the issue's 10-22.
     [("euler", 1.8, 2.2), ("midpoint", 3.5, 4.5), ("rk4", 10.0, 22.0)],
 )
+@pytest.mark.slow  # 9 compilations (45 s); tests/data/test_world_ins.py checks the orders
 def test_convergence_order(final_errors, method, low, high):
     for coarse, finer in ((100, 200), (200, 400)):
         ratio = final_errors[method, coarse] / final_errors[method, finer]
         assert low < ratio < high, (method, coarse, ratio)
 
 
+@pytest.mark.slow  # shares `final_errors` with test_convergence_order
 def test_rk4_accuracy(final_errors):
     # Issue "Data world": < 1 mm after 30 s at 200 Hz (observed ~1e-8 m); Euler at 100 Hz
     # drifts ~1 m, so the errors are not trivially zero.

@@ -251,6 +251,7 @@ def test_float32_acceptance():
     assert np.mean(_succeeded(res) & (rot_deg < 0.5) & (trans_pct < 1.0)) > 0.99
 
 
+@pytest.mark.slow  # 29 s of compilation: the default suite keeps under its 8-minute target
 def test_gradient_flows_through_the_refinement_not_the_search():
     # The hypothesis search and the refinement's iterations are discrete or carry no gradient;
     # the pose's derivative w.r.t. the pixels is that of the least-squares optimum on the
