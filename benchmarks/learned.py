@@ -20,9 +20,6 @@ Writes `benchmarks/results/learned.json` (`--quick`: `learned.quick.json`, two s
 
 import argparse
 import json
-import os
-import platform
-import sys
 import time
 
 import jax
@@ -30,14 +27,13 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
+from _common import machine, write_results  # noqa: E402
 
 from msjax.data import synthetic  # noqa: E402
 from msjax.geometry import se3, so3  # noqa: E402
 from msjax.nets import data as net_data  # noqa: E402
 from msjax.studies import learned as learned_study  # noqa: E402
 from msjax.vio import learned, pipeline  # noqa: E402
-
-RESULTS = os.path.join(os.path.dirname(__file__), "results")
 
 
 def _relative(traj) -> np.ndarray:
@@ -144,16 +140,11 @@ def main(argv=None) -> int:
         print(f"  {k:22s} {v:.4f}")
     print(json.dumps({k: v for k, v in summary.items() if not isinstance(v, dict)}))
     out = {
-        "machine": {"processor": platform.processor() or platform.machine(),
-                    "cpus": os.cpu_count(), "python": sys.version.split()[0]},
-        "weights": source, "duration_s": args.duration, "summary": summary, "sequences": rows,
+        "machine": machine(), "quick": args.quick, "weights": source,
+        "duration_s": args.duration, "summary": summary, "sequences": rows,
         "command": "python benchmarks/learned.py" + (" --quick" if args.quick else ""),
     }  # fmt: skip
-    os.makedirs(RESULTS, exist_ok=True)
-    path = os.path.join(RESULTS, "learned.quick.json" if args.quick else "learned.json")
-    with open(path, "w") as fh:
-        json.dump(out, fh, indent=1)
-    print(f"wrote {path}")
+    print(f"wrote {write_results('learned', out)}")
     return 0
 
 
