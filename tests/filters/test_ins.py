@@ -134,10 +134,11 @@ def test_irregular_dt(fine, rng):
     n = int(DURATION * FINE)
     steps = (1.0 + rng.uniform(-0.25, 0.25, n)) / FINE
     t = jnp.asarray(np.concatenate([[0.0], np.cumsum(steps)]))
+    INTEGRATE["rk4"](*problem(fine)[:4])  # the regular 400 Hz grid (slow: `final_errors` too)
     before = INTEGRATE["rk4"]._cache_size()
     x0, g, a, dt, k = problem(kinematics(t))
     xs, _ = INTEGRATE["rk4"](x0, g, a, dt)
-    assert INTEGRATE["rk4"]._cache_size() <= max(before, 1)
+    assert INTEGRATE["rk4"]._cache_size() == before
     # Fourth order with irregular nodes: 7.6e-10 m observed; 1e-6 m leaves a wide margin and
     # fails badly if the per-sample dt is ignored (the mean dt gives 5.2 m).
     assert float(jnp.linalg.norm(xs.position[-1] - k.positions[-1])) < 1e-6
