@@ -186,14 +186,12 @@ def run_filter(
         "unusable": (has & ~acc & ~gated).sum(axis=0).tolist(),
         "skipped": (~has).sum(axis=0).tolist(),
         # Consistency: the measurements whose NIS is inside the 95% chi-square bound (6 dof);
-        # for a consistent covariance about 95% of `given`.
-        "within_95": (has & (nis <= _CHI2_95)).sum(axis=0).tolist(),
+        # for a consistent covariance about 95% of `given` (computed here, not at import: a
+        # JAX call at import starts the backend before `jax.distributed.initialize`).
+        "within_95": (has & (nis <= float(chi2_ppf(0.95, 6.0)))).sum(axis=0).tolist(),
         "imu_steps_skipped": eskf.FilterStatus.counts(status)["imu_skipped"],
     }
     return FilterResult(Trajectory(fr.times, pos, quat), counts, outputs, pose_cov)
-
-
-_CHI2_95 = float(chi2_ppf(0.95, 6.0))
 
 
 def _ext(x, count, fill=0.0):
