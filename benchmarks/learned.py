@@ -58,13 +58,13 @@ def _ate(entry: dict) -> float | None:
 def one_sequence(name: str, seed: int, duration: float, methods: dict, mean_motion) -> dict:
     seq = synthetic.sequence(name, seed=seed, duration=duration)
     t0 = time.perf_counter()
-    res = pipeline.run_sequence(seq, [learned.CONFIG], seed=seed, progress=False,
+    res = pipeline.run_sequence(seq, [pipeline.LEARNED_CONFIG], seed=seed, progress=False,
                                 learned=methods)  # fmt: skip
     wall = time.perf_counter() - t0
     fr = pipeline.prepare(seq, "visible_left")
     target = _relative(fr.groundtruth)
-    block = res["results"][learned.CONFIG]
-    trajs = res["trajectories"][learned.CONFIG]
+    block = res["results"][pipeline.LEARNED_CONFIG]
+    trajs = res["trajectories"][pipeline.LEARNED_CONFIG]
     pairs = {
         "zero_motion": _errors(np.zeros_like(target), target),
         "mean_motion": _errors(np.broadcast_to(mean_motion, target.shape), target),

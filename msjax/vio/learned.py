@@ -47,7 +47,6 @@ from msjax.vision import thermal as thermal_norm
 __all__ = [
     "BATCH",
     "CAMERAS",
-    "CONFIG",
     "FEATURE_SCALE",
     "METHODS",
     "Inputs",
@@ -72,9 +71,6 @@ METHODS = ("deepvio",)
 """The learned methods of `msjax run --method` (each a `msjax.nets.registry` pose model)."""
 CAMERAS = ("visible_left", "thermal_left")
 """The cameras a DeepVIO reads (its two flow networks)."""
-CONFIG = "multispectral"
-"""The camera configuration whose rows a learned method's results join (its cameras are
-`CAMERAS`, the cross-modal pair of `msjax.vio.configs.MULTISPECTRAL`)."""
 BATCH = 32
 """Pairs per network call (padded), so every sequence length shares one compilation."""
 FEATURE_SCALE = (0.1, 0.01, 0.1)

@@ -130,7 +130,8 @@ CONFIGS = tuple(camera_configs.CONFIGS)
 visible and thermal VO in the EKF."""
 METHODS = ("ins", "vo", "ekf")
 LEARNED_CONFIG = "multispectral"
-"""The configuration whose results hold the learned methods' rows (`msjax.vio.learned.CONFIG`)."""
+"""The configuration whose results hold the learned methods' rows: its cameras, the left
+visible and left thermal ones, are those `msjax.vio.learned.CAMERAS` reads."""
 
 
 FRONTEND_OPTIONS: dict[str, FrontendOptions] = {
@@ -277,9 +278,10 @@ def run_sequence(
         learned: learned methods `{name: msjax.vio.learned.LearnedOdometry}` (e.g.
             `{"deepvio": ...}`); each adds the rows `name` (its motions chained from the start,
             as the VO) and `name+ekf` (its motions and covariances as the EKF's measurements,
-            no stereo VO) to the configuration `msjax.vio.learned.CONFIG` ("multispectral",
-            whose cameras it reads), which must be among `configs`. Without an IMU both are
-            `ABSENT_NO_IMU` (the networks take the IMU window).
+            no stereo VO) to the configuration `LEARNED_CONFIG` ("multispectral", whose
+            cameras it reads), which must be among `configs`. Without an IMU both are
+            `ABSENT_NO_IMU` (the networks take the IMU window). Without ground truth the
+            chain starts at the identity, not turned to gravity as the classical VO is.
 
     Returns:
         `{"sequence", "seed", "frames", "results": {config: {"ins"|"vo"|"ekf": {"ate",
