@@ -243,11 +243,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     from msjax.cli import evaluate as eval_command
     from msjax.cli import montecarlo as montecarlo_command
+    from msjax.cli import study as study_command
     from msjax.cli import train as train_command
     from msjax.cli import tune as tune_command
 
     eval_command.add_parser(sub)
     montecarlo_command.add_parser(sub)
+    study_command.add_parser(sub)
     train_command.add_parser(sub)
     tune_command.add_parser(sub)
     return parser

@@ -148,7 +148,7 @@ def _config_list(values: list[str] | None) -> list[str] | None:
     return out
 
 
-def _persistent_compilation_cache() -> None:
+def persistent_compilation_cache() -> None:
     """Keep compiled XLA programs under the msjax cache (`<cache>/jax`), so that a second
     `msjax run` skips most of the first one's compilation; not when `MSJAX_CACHE=off` or when
     the user has set `jax_compilation_cache_dir` already."""
@@ -321,7 +321,7 @@ def run(args: argparse.Namespace) -> int:
     if learned_names and seq.imu is None:
         raise InputError(f"--method {','.join(learned_names)}: sequence {seq.name!r} has no "
                          "IMU, and the learned methods take its samples between the frames")
-    _persistent_compilation_cache()
+    persistent_compilation_cache()
     learned = _learned_methods(args, learned_names, args.quiet)
     # Every source `msjax run` reads has an IMU preset or no IMU (`params.PRESETS`).
     result = pipeline.run_sequence(

@@ -207,3 +207,79 @@ def plot_evaluation(
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize="small")
     return _save(fig, path)
+
+
+def plot_top_view_panels(
+    panels: Mapping[str, Mapping[str, Trajectory]],
+    path: PathLike,
+    *,
+    reference: Trajectory | None = None,
+    title: str | None = None,
+) -> PathLike:
+    """Top views side by side, one panel per group (e.g. per camera configuration: its INS, VO
+    and EKF), each with the reference drawn dashed black (the thesis's per-sequence figure).
+
+    Args:
+        panels: by panel title, trajectories by name, in one world frame (metres).
+        path: the PNG to write.
+        reference: the ground truth, drawn in every panel (None: none).
+        title: the figure's title.
+
+    Returns:
+        `path`.
+    """
+    if not panels or not all(panels.values()):
+        raise ValueError("plot_top_view_panels: panels is empty or has an empty panel")
+    cols = min(len(panels), 3)
+    rows = -(-len(panels) // cols)
+    fig, axes = _figure(rows, cols, size=(4.2 * cols, 3.8 * rows))
+    for k, (name, trajs) in enumerate(panels.items()):
+        ax = axes[k // cols, k % cols]
+        ref = {} if reference is None else {"ground truth": reference}
+        _top_view(ax, {**ref, **trajs}, None if reference is None else "ground truth")
+        ax.set_title(name)
+    for k in range(len(panels), rows * cols):
+        axes[k // cols, k % cols].set_axis_off()
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def plot_error_against_time(
+    ref: Trajectory, groups: Mapping[str, Mapping[str, Trajectory]], path: PathLike,
+    *, title: str | None = None,
+) -> PathLike:  # fmt: skip
+    """Position error norm `|p_est - p_ref|` against time: one panel per group (e.g. "VO",
+    "EKF"), one line per estimate in it (e.g. per camera configuration, the thesis's error
+    per modality).
+
+    Args:
+        ref: reference trajectory (n poses).
+        groups: by panel title, estimates by name associated with `ref` (n poses each).
+        path: the PNG to write.
+        title: the figure's title.
+
+    Returns:
+        `path`.
+    """
+    p_ref = _positions(ref, "ref")
+    if not groups or not all(groups.values()):
+        raise ValueError("plot_error_against_time: groups is empty or has an empty group")
+    t = np.asarray(ref.timestamps, dtype=np.float64)
+    t = t - t[0]
+    fig, axes = _figure(len(groups), 1, size=(7.0, 2.8 * len(groups) + 0.6))
+    for k, (group, ests) in enumerate(groups.items()):
+        ax = axes[k, 0]
+        for name, est in ests.items():
+            p = _positions(est, f"estimate {name!r}")
+            if p.shape != p_ref.shape:
+                raise ValueError(f"plot_error_against_time: estimate {name!r} has "
+                                 f"{p.shape[0]} poses, ref {p_ref.shape[0]}")  # fmt: skip
+            ax.plot(t, np.linalg.norm(p - p_ref, axis=-1), label=name)
+        ax.set_ylabel(f"{group} position error (m)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize="small")
+    axes[-1, 0].set_xlabel("time (s)")
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)

@@ -201,7 +201,10 @@ def fit_covariance(
 
 @eqx.filter_jit
 def _predict_chunk(model: Any, state: Any, visible: Array, thermal: Array, imu: Array) -> Array:
-    return jax.vmap(lambda v, t, m: model(v, t, m, state, inference=True)[0])(visible, thermal, imu)
+    # equinox's layers (batch norm's `momentum ** counter`) need JAX's standard promotion.
+    with jax.numpy_dtype_promotion("standard"):
+        return jax.vmap(lambda v, t, m: model(v, t, m, state, inference=True)[0])(
+            visible, thermal, imu)
 
 
 def predict(
@@ -286,14 +289,15 @@ def penultimate(method: LearnedOdometry, inputs: Inputs) -> Float[np.ndarray, "n
     net, state = method.model, method.state
 
     def one(v, t, m):
-        flows = net.flows(v, t, state)
-        coarse, _ = net.motion_removal(flows, state, inference=True)
-        fine, _ = net.super_resolution(coarse, state, inference=True)
-        enc, _ = net.imu_encoder(m, state, inference=True)
-        y = jnp.concatenate([fine.reshape(-1), enc])
-        for layer in net.head.layers[:-1]:
-            y = layers.leaky_relu(layer(y))  # dropout is the identity in inference
-        return y
+        with jax.numpy_dtype_promotion("standard"):  # equinox's batch norm (`_predict_chunk`)
+            flows = net.flows(v, t, state)
+            coarse, _ = net.motion_removal(flows, state, inference=True)
+            fine, _ = net.super_resolution(coarse, state, inference=True)
+            enc, _ = net.imu_encoder(m, state, inference=True)
+            y = jnp.concatenate([fine.reshape(-1), enc])
+            for layer in net.head.layers[:-1]:
+                y = layers.leaky_relu(layer(y))  # dropout is the identity in inference
+            return y
 
     f = eqx.filter_jit(jax.vmap(one))
     return np.concatenate([np.asarray(f(*(jnp.asarray(a[i:i + BATCH]) for a in inputs)))

@@ -186,6 +186,11 @@ def test_run_method_deepvio_trains_on_first_use(tmp_path, capsys, monkeypatch):
     assert cli.main([*argv, "--overwrite"]) == 0
     again = capsys.readouterr().out
     assert "training" not in again and f"deepvio: weights {path}" in again
+    # The weights read back from the cache run as the trained ones did (under the tests'
+    # strict dtype promotion too: equinox's batch norm is called under standard promotion).
+    block = json.loads((tmp_path / "run.json").read_text())["results"]["multispectral"]
+    for name in ("deepvio", "deepvio+ekf"):
+        assert block[name]["status"] == "ok" and block[name]["ate"]["rmse"] < 1.0
 
 
 @pytest.mark.slow
