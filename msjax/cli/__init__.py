@@ -19,6 +19,10 @@ Commands that exist today (`msjax --help` lists them):
   little.
 - `msjax train MODEL`: train one of the networks of thesis chapters 4-5 (`msjax.nets`) on
   rendered synthetic sequences, with checkpoints, `--resume` and a JSON summary.
+- `msjax study thesis`: grid sequences x camera configurations x methods (classical and the
+  learned ones) into one report folder (`report.md`, `results.json`, each sequence's TUM files
+  and figures; `msjax.studies.thesis`), in worker processes or on Ray; a second invocation
+  reuses the sequences it finished.
 
 Errors (DESIGN.md §15), the same for every command (`main`): bad input or arguments print one
 line `msjax <command>: <what>: <problem>` on stderr and exit with code 2 (`msjax.errors.InputError`

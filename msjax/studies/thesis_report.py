@@ -2,10 +2,12 @@
 
 `results(plan, summaries, failed, ...)` gathers the finished sequences' summaries and the
 per-class means; `markdown(results)` writes them as the report: the plan and wall times, one
-overview table (EKF and learned ATE per configuration and class), then per class (interference
-x round, e.g. `none-empty`) a table of every configuration and method, each cell the mean over
-the class's finished sequences of ATE RMSE (m, SE(3)-aligned), RPE per frame (m, deg) and drift
-(% of distance), and the class's figures (top view and error against time per sequence).
+overview table (the ATE of every configuration and method per class), with learned methods a
+table of the held-out trajectory 4 alone (the learned methods trained on trajectories 1-3),
+then per class (interference x round, e.g. `none-empty`) a table of every configuration and
+method, each cell the mean over the class's finished sequences of ATE RMSE (m, SE(3)-aligned),
+RPE per frame (m, deg) and drift (% of distance), and the class's figures (top view and error
+against time per sequence).
 """
 
 import math
@@ -18,6 +20,8 @@ from msjax.vio.pipeline import LEARNED_CONFIG, METHODS
 
 CLASSES = tuple(f"{c}-{r}" for r in synthetic.ROUNDS for c in synthetic.INTERFERENCE)
 """The grid's classes (interference x round), in the thesis's order."""
+HELD_OUT = "traj4"
+"""The trajectory the learned methods did not train on (`msjax.studies.learned`)."""
 METRICS = ("ate_rmse_m", "rpe_translation_m", "rpe_rotation_deg", "drift_percent")
 """The per-class means of every configuration and method."""
 
@@ -98,7 +102,9 @@ def results(
     wall_s: float,
 ) -> dict[str, Any]:
     """The content of `results.json`: the plan, the weights' SHA-256, which sequences were
-    reused / failed, this invocation's wall time, each sequence's summary and the class means."""
+    reused / failed, this invocation's wall time, the worker seconds of all finished sequences
+    (rendering, running, files; whichever invocation ran them), each sequence's summary and
+    the class means."""
     rows = methods_of(plan.configs, plan.methods)
     return {
         "plan": plan.as_dict(),
@@ -108,8 +114,9 @@ def results(
         "failed": dict(failed),
         "missing": [n for n in plan.sequences if n not in summaries and n not in failed],
         "wall_s": wall_s,
-        "sequence_wall_s": sum(sum((s.get("wall_s") or {}).values())
-                               for n, s in summaries.items() if n not in reused),  # fmt: skip
+        "sequence_s": {part: sum(float((s.get("wall_s") or {}).get(part, 0.0))
+                                 for s in summaries.values())
+                       for part in ("render", "run", "files")},  # fmt: skip
         "classes": class_means(summaries, rows),
         "sequences": dict(summaries),
     }
@@ -154,7 +161,9 @@ def markdown(res: Mapping[str, Any]) -> str:
         f"{plan['duration']:g} s each at {w}x{h}, world seed {plan['seed']}; configurations "
         f"{', '.join(plan['configs'])}; methods classical"
         + "".join(f", {m}" for m in plan["methods"]) + ". "
-        f"This invocation: {res['wall_s']:.0f} s wall time.",
+        f"This invocation: {res['wall_s']:.0f} s wall time; the finished sequences took "
+        f"{sum(res['sequence_s'].values()):.0f} s of worker time (rendering "
+        f"{res['sequence_s']['render']:.0f} s).",
         "",
         "Each cell is the mean over a class's finished sequences (trajectories 1-4) of the ATE "
         "RMSE (m, after an SE(3) alignment), the RPE per frame pair (m and deg, RMSE) and the "
@@ -177,6 +186,23 @@ def markdown(res: Mapping[str, Any]) -> str:
             body.append([config, method, *cells])
         lines += _table(["config", "method", *(c for c in CLASSES if c in classes)], body)
         lines.append("")
+    held_out = [n for n in res["finished"] if n.startswith(HELD_OUT)]
+    if plan["methods"] and held_out:
+        lines += [
+            f"## Held out: {HELD_OUT}", "",
+            f"The learned methods trained on trajectories 1-3 of every class "
+            f"(`msjax.studies.learned`), so only {HELD_OUT} is new to them. ATE RMSE (m) there:",
+            "",
+        ]  # fmt: skip
+        body = []
+        for config, method in rows:
+            if config == LEARNED_CONFIG:
+                cells = []
+                for n in held_out:
+                    entry = res["sequences"][n]["results"][config].get(method) or {}
+                    cells.append(_fmt((entry.get("ate") or {}).get("rmse"), ".3f"))
+                body.append([config, method, *cells])
+        lines += _table(["config", "method", *(class_of(n) for n in held_out)], body) + [""]
     for cls in CLASSES:
         if cls not in classes:
             continue
@@ -203,5 +229,5 @@ def markdown(res: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["CLASSES", "METRICS", "class_means", "class_of", "markdown", "methods_of", "results",
-           "sequence_line"]  # fmt: skip
+__all__ = ["CLASSES", "HELD_OUT", "METRICS", "class_means", "class_of", "markdown", "methods_of",
+           "results", "sequence_line"]  # fmt: skip

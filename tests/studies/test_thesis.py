@@ -156,10 +156,10 @@ def test_class_tables_on_hand_made_summaries():
                                         enumerate(("ins", "vo", "ekf"), start=1)},
                             "multispectral": ms}}  # fmt: skip
 
-    plan = thesis.Plan(("traj1-none-empty", "traj2-none-empty", "traj1-thermal-objects"),
+    plan = thesis.Plan(("traj1-none-empty", "traj2-none-empty", "traj4-thermal-objects"),
                        ("visible", "multispectral"), ("deepvio",), 1.0, 0, (64, 48))
     summaries = {"traj1-none-empty": summary(1.0), "traj2-none-empty": summary(3.0, True),
-                 "traj1-thermal-objects": summary(10.0)}  # fmt: skip
+                 "traj4-thermal-objects": summary(10.0)}  # fmt: skip
     res = thesis_report.results(plan, summaries, {}, weights={"deepvio": "ab"}, reused=[],
                                 wall_s=1.0)  # fmt: skip
     none = res["classes"]["none-empty"]["means"]
@@ -168,12 +168,14 @@ def test_class_tables_on_hand_made_summaries():
     learned = none["multispectral"]["deepvio+ekf"]
     assert learned["n"] == 1 and learned["ate_rmse_m"] == pytest.approx(5.0)
     assert learned["not_ok"] == [("traj2-none-empty", "failed: ValueError: x")]
-    assert res["classes"]["thermal-objects"]["sequences"] == ["traj1-thermal-objects"]
+    assert res["classes"]["thermal-objects"]["sequences"] == ["traj4-thermal-objects"]
     text = thesis_report.markdown(res)
     assert "| multispectral | deepvio+ekf | 5.0000 | 0.50000 | 10.0000 | 500.00 | 1 |" in text
     assert "- traj2-none-empty multispectral deepvio+ekf: failed: ValueError: x" in text
     assert text.index("## none-empty") < text.index("## thermal-objects")
     assert "| config | method | none-empty | thermal-objects |" in text
+    held_out = text[text.index("## Held out: traj4"):text.index("## none-empty")]
+    assert "| multispectral | deepvio+ekf | 50.000 |" in held_out and "| visible |" not in held_out
 
 
 @pytest.mark.slow
