@@ -26,6 +26,7 @@ def test_info_json(capsys):
     assert info["packages"]["jax"] != "missing"
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_ransac_study_json(capsys):
     assert cli.main(["ransac", "--trials", "4", "--points", "60", "--hypotheses", "64",
                      "--json"]) == 0

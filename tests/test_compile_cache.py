@@ -4,9 +4,12 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 from msjax import cli
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_corrupt_compiled_entry_is_dropped_so_the_next_run_writes_a_good_one(tmp_path):
     # JAX itself only warns on an unreadable entry and keeps it, so every later run would warn.
     # Three processes on one cache: fill it, corrupt every entry, then run twice more: the first

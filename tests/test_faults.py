@@ -100,6 +100,7 @@ def _scenario(seconds=2.0, rate=100.0, stride=10):
     }
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_each_class_injects_something():
     """Every class changes the filter's input stream relative to the fault-free run."""
     options = faults.FaultOptions(drop_probability=0.5, duplicate_probability=0.5,
@@ -166,6 +167,7 @@ def test_deduplicate_rejects_repeated_frame_times():
     np.testing.assert_array_equal(keep, [False, True, False, False, True, False, True])
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_imu_limits_skip_spikes_and_hold_keeps_time():
     n = 30
     scen = _scenario(seconds=n / 100.0, stride=10)

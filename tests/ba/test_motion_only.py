@@ -350,6 +350,7 @@ def test_depth_sigma_whitening_is_the_inverse_square_root_of_the_residual_covari
                                    atol=1e-12)  # fmt: skip
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_depth_sigma_weights_uncertain_points_and_keeps_the_covariance_calibrated():
     """Points whose depth is off by N(0, s²) relative (s = 2-12 %, growing with depth as for
     stereo): with `depth_sigma` BA is the maximum-likelihood estimate, so its errors are

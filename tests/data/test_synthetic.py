@@ -100,6 +100,7 @@ def test_imu_matches_ground_truth_model(monkeypatch):
                                rtol=0.05)  # fmt: skip
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_cache_roundtrip_ffc_and_determinism(tmp_path, monkeypatch):
     monkeypatch.setenv("MSJAX_CACHE", str(tmp_path))
     seq = synthetic.sequence("traj1-none-empty", duration=12.0, resolution=SMALL)

@@ -38,6 +38,7 @@ def final_errors():
     return errors
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 @pytest.mark.parametrize("method, low, high", [("euler", 1.8, 2.2), ("rk4", 10.0, 22.0)])
 def test_error_falls_at_the_integrator_order(final_errors, method, low, high):
     # First order halves the error per doubled rate; fourth order divides it by 16. The bands
@@ -47,6 +48,7 @@ def test_error_falls_at_the_integrator_order(final_errors, method, low, high):
         assert low < ratio < high, (method, coarse, ratio, final_errors)
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_rk4_at_200_hz_below_a_millimetre(final_errors):
     assert final_errors["rk4", 200] < 1e-3, final_errors
     assert final_errors["euler", 200] > 100 * final_errors["rk4", 200]  # the test can tell

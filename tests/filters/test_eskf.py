@@ -412,6 +412,7 @@ def monte_carlo():
     return inputs, initial, BATCH(ADIS, inputs, initial, OFF)
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_run_vmaps_over_runs():
     inputs, initial, batch = monte_carlo()
     single = RUN(ADIS, jax.tree_util.tree_map(lambda a: a[2], inputs),

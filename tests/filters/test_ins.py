@@ -108,6 +108,7 @@ def test_rk4_accuracy(final_errors):
     assert final_errors["euler", 100] > 0.1
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_vmap_over_initial_states(fine):
     x0, g, a, dt, _ = problem(fine, 4)
     ref, _ = INTEGRATE["rk4"](x0, g, a, dt)

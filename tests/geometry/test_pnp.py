@@ -323,6 +323,7 @@ def test_refine_converges_to_rounding_not_to_sqrt_eps(rng):
                                rtol=0, atol=1e-13)  # fmt: skip
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_implicit_gradient_is_the_derivative_of_the_optimum(rng):
     # The refined pose's derivative w.r.t. pixels and points is -H⁻¹ ∂²c/∂ξ∂θ at the optimum,
     # whatever iterations found it: compared with central differences of the converged

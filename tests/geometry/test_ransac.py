@@ -164,6 +164,7 @@ def test_acceptance_50pct_outliers():
     assert _batched._cache_size() == 1
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_all_outliers_fail():
     pw, px, *_ = _problems(2, outlier_ratio=1.0)
     res = _ransac(1, pw, px, np.ones((_BATCH, _N), bool))

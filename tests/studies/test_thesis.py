@@ -10,14 +10,35 @@ with a learned method (an untrained DeepVIO: the wiring, not its accuracy, is te
 import json
 import math
 
+import numpy as np
 import pytest
 
 from msjax import cli
 from msjax.studies import thesis, thesis_report
 
-ARGS = ["study", "thesis", "--duration", "0.3", "--resolution", "320x240", "--configs",
+ARGS = ["study", "thesis", "--duration", "1", "--resolution", "64x48", "--configs",
         "visible", "--methods", "classical", "--quiet"]  # fmt: skip
-TWO = "traj1-none-empty,traj2-both-objects"
+TWO = "traj2-none-empty,traj2-both-objects"  # one trajectory: its kinematics compile once
+
+
+@pytest.fixture
+def simulated_vo(monkeypatch):
+    """The study's pipeline runs with a stand-in VO (zero motion, unit covariance) and no
+    rendering (the frame cache off): the study's own work is what the default pass tests; the
+    slow pass runs the real front-end. Returns the real `run_sequence`."""
+    from msjax.vio import pipeline, visual
+
+    real = pipeline.run_sequence
+
+    def measure(config):
+        return visual.from_body_motions(np.zeros((19, 6)), np.broadcast_to(np.eye(6), (19, 6, 6)))
+
+    def run_sequence(seq, *args, **kwargs):
+        return real(seq, *args, measure=measure, **kwargs)
+
+    monkeypatch.setenv("MSJAX_CACHE", "off")
+    monkeypatch.setattr(pipeline, "run_sequence", run_sequence)
+    return run_sequence
 
 
 def _main(argv, capsys):
@@ -34,22 +55,22 @@ def _mtimes(folder):
             if p.is_file()}  # fmt: skip
 
 
-def test_study_writes_the_report_and_reuses_finished_sequences(tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("MSJAX_CACHE", str(tmp_path / "cache"))
+def test_study_writes_the_report_and_reuses_finished_sequences(tmp_path, monkeypatch, capsys,
+                                                               simulated_vo):  # fmt: skip
     monkeypatch.chdir(tmp_path)
     code, out, err = _main([*ARGS, "--sequences", TWO, "--out", "rep"], capsys)
     assert code == 0, err
     assert "0 finished earlier (reused), 2 to run" in out and "[2/2]" in out
     rep = tmp_path / "rep"
     res = json.loads((rep / "results.json").read_text())
-    assert res["finished"] == ["traj1-none-empty", "traj2-both-objects"] and not res["failed"]
+    assert res["finished"] == TWO.split(",") and not res["failed"]
     assert set(res["classes"]) == {"none-empty", "both-objects"}
     for block in res["classes"].values():
         for method in ("ins", "vo", "ekf"):
             cell = block["means"]["visible"][method]
             assert cell["n"] == 1 and math.isfinite(cell["ate_rmse_m"]) and not cell["not_ok"]
     # The class mean of one sequence is that sequence's entry.
-    entry = res["sequences"]["traj1-none-empty"]["results"]["visible"]["ekf"]
+    entry = res["sequences"]["traj2-none-empty"]["results"]["visible"]["ekf"]
     assert res["classes"]["none-empty"]["means"]["visible"]["ekf"]["ate_rmse_m"] == \
         entry["ate"]["rmse"]  # fmt: skip
     text = (rep / "report.md").read_text()
@@ -72,28 +93,28 @@ def test_study_writes_the_report_and_reuses_finished_sequences(tmp_path, monkeyp
     # folder is not written, and the next invocation retries it.
     from msjax.vio import pipeline
 
-    real = pipeline.run_sequence
+    real = simulated_vo
 
     def boom(seq, *a, **k):
-        if seq.name.startswith("traj3"):
+        if seq.name == "traj2-thermal-empty":
             raise RuntimeError("boom")
         return real(seq, *a, **k)
 
     monkeypatch.setattr(pipeline, "run_sequence", boom)
-    code, out, err = _main([*ARGS, "--sequences", TWO + ",traj3-none-empty", "--out", "rep"],
+    code, out, err = _main([*ARGS, "--sequences", TWO + ",traj2-thermal-empty", "--out", "rep"],
                            capsys)  # fmt: skip
     assert code == 1 and "2 finished earlier (reused), 1 to run" in out
-    assert "traj3-none-empty: failed: RuntimeError: boom" in out and "1 sequences failed" in err
+    assert "traj2-thermal-empty: failed: RuntimeError: boom" in out and "1 sequences failed" in err
     res = json.loads((rep / "results.json").read_text())
-    assert res["failed"] == {"traj3-none-empty": "RuntimeError: boom"}
+    assert res["failed"] == {"traj2-thermal-empty": "RuntimeError: boom"}
     assert res["finished"] == TWO.split(",")
-    assert not (rep / "sequences" / "traj3-none-empty").exists()
+    assert not (rep / "sequences" / "traj2-thermal-empty").exists()
     assert "## Failed sequences" in (rep / "report.md").read_text()
     monkeypatch.setattr(pipeline, "run_sequence", real)
-    code, out, _ = _main([*ARGS, "--sequences", "traj3-none-empty", "--out", "rep"], capsys)
+    code, out, _ = _main([*ARGS, "--sequences", "traj2-thermal-empty", "--out", "rep"], capsys)
     assert code == 0 and "0 finished earlier (reused), 1 to run" in out
-    assert (rep / "sequences" / "traj3-none-empty" / "summary.json").is_file()
-    assert (rep / "sequences" / "traj1-none-empty" / "summary.json").is_file()  # kept
+    assert (rep / "sequences" / "traj2-thermal-empty" / "summary.json").is_file()
+    assert (rep / "sequences" / "traj2-none-empty" / "summary.json").is_file()  # kept
 
 
 def test_a_changed_setting_or_weights_file_is_not_reused(tmp_path):
@@ -188,7 +209,7 @@ def test_worker_processes_and_ray_give_the_in_process_numbers(tmp_path, monkeypa
 
     from msjax.vio import learned
 
-    monkeypatch.setenv("MSJAX_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("MSJAX_CACHE", str(tmp_path / "cache"))  # rendered once, for all three
     method = learned.new("deepvio", "small", (96, 72))
     weights = learned.save(tmp_path / "w.eqx", method)
     plan = thesis.Plan(tuple(TWO.split(",")), ("visible", "multispectral"), ("deepvio",), 0.5,
