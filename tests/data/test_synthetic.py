@@ -129,6 +129,7 @@ def test_cache_roundtrip_ffc_and_determinism(tmp_path, monkeypatch):
     assert not np.array_equal(other.cameras["thermal_left"].images[0], th[0])
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_render_all_fills_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("MSJAX_CACHE", str(tmp_path))
     seq = synthetic.sequence("traj4-both-objects", duration=0.2, resolution=SMALL)

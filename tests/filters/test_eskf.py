@@ -158,6 +158,7 @@ def test_zero_noise_run_is_the_euler_ins():
     assert 1e-4 < float(err[-1]) < 0.5
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_zero_noise_rk4_run_reproduces_ground_truth_below_a_millimetre():
     """Issue acceptance: zero noise, no measurements, RK4 at 200 Hz: < 1 mm after 30 s."""
     n = int(30 * RATE)
@@ -429,6 +430,7 @@ def test_run_vmaps_over_runs():
     assert RUN.jitted._cache_size() == cache  # new values, same shapes: no recompilation
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_consistency_anees_in_band():
     runs = RUNS
     _, _, out = monte_carlo()

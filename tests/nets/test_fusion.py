@@ -108,6 +108,7 @@ def test_bad_arguments(key, tiny_fusenet):
 # --------------------------------------------------------------------------- loss and freezing
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_loss_finite_on_all_zero_thermal(key, tiny_fusenet):
     # The thesis's SSIM divided by zero on dark thermal images (5.2.3); ours must give a finite
     # loss and finite gradients for all-zero thermal, and for all-zero inputs of both bands.

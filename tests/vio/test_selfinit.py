@@ -53,6 +53,7 @@ def run(request):
     return rest, seq, gt, out
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_the_filter_starts_itself_and_nothing_is_scored(run):
     rest, seq, gt, out = run
     init = out["init"]["visible"]
@@ -83,6 +84,7 @@ def test_the_filter_starts_itself_and_nothing_is_scored(run):
         assert init["frames"] > selfinit.REST_FRAMES and init["gravity_misfit"] is None
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_the_trajectories_are_the_truth_up_to_position_and_yaw(run):
     # Exact VO: the VO is the ground truth after a 4-DoF (position + yaw) alignment, because
     # the self-initialisation turned it to gravity (error ~ the start's tilt times the path

@@ -78,6 +78,7 @@ def test_compose_trajectory_matches_matrix_chain_and_fills_failures(rng):
     np.testing.assert_array_equal(filled[4], zs[4])
 
 
+@pytest.mark.slow  # moved from the default suite to keep it under 8 min on 2 cores
 def test_chained_covariance_is_the_first_order_covariance_of_the_whole_chain(rng):
     # Independent of `se3.compose_covariance`: differentiate the final chained pose with
     # respect to every motion's perturbation at once (jacfwd over the whole chain) and sum
