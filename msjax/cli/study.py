@@ -80,7 +80,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     t.add_argument("--overwrite", action="store_true",
                    help="replace a non-empty --out folder msjax study did not write, or start "
                    "afresh in its own (default: reuse what it finished)")
-    t.add_argument("--quiet", action="store_true", help="no progress bars while training")
+    t.add_argument("--quiet", action="store_true", help="no progress bars")
     t.set_defaults(func=run_command)
     return p
 
@@ -168,6 +168,7 @@ def _study(args: argparse.Namespace, sequences: list[str], configs: list[str],
         plan, out, methods=loaded, workers=args.workers, ray=args.ray,
         float32=args.float32,
         compile_cache=getattr(jax.config, "jax_compilation_cache_dir", None),
+        progress=not args.quiet,
     )  # fmt: skip
     print(f"wrote {out / 'report.md'} and {out / 'results.json'}: {len(res['finished'])} of "
           f"{len(sequences)} sequences ({len(res['reused'])} reused), {res['wall_s']:.0f} s")

@@ -329,6 +329,7 @@ def study(
     float32: bool = False,
     compile_cache: str | None = None,
     say: Callable[[str], None] = print,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Run `plan` into the report folder `out` (module docstring); returns `results.json`'s
     content. `out` must be prepared by the caller (`msjax.files.prepare_output_dir(...,
@@ -344,7 +345,8 @@ def study(
             sequences as Ray tasks instead (`workers` is then unused; `start_ray`).
         float32: the workers' precision (default float64).
         compile_cache: the workers' persistent compilation cache folder (None: off).
-        say: where progress lines go.
+        say: where progress lines go (one per finished sequence).
+        progress: a tqdm bar over the sequences to run (the lines then print above it).
     """
     from msjax.studies import thesis_report
     from msjax.vio import learned
@@ -398,16 +400,22 @@ def study(
         stream = _processes(tasks, min(workers, len(tasks)), blobs)
     else:
         stream = _in_process(tasks, methods, weights)
-    for k, done in enumerate(stream, start=1):
-        name = done["name"]
-        if "error" in done:
-            failed[name] = done["error"]
-            say(f"[{k}/{len(tasks)}] {name}: failed: {done['error']}")
-        else:
-            _write_sequence(out, done)
-            summaries[name] = done["summary"]
-            say(f"[{k}/{len(tasks)}] {name}: {thesis_report.sequence_line(done['summary'])}")
-        write_report()
+    from tqdm import tqdm
+
+    with tqdm(total=len(tasks), desc="study", unit="sequence", disable=not progress) as bar:
+        line = bar.write if progress and say is print else say  # lines above the bar
+        for k, done in enumerate(stream, start=1):
+            name = done["name"]
+            if "error" in done:
+                failed[name] = done["error"]
+                line(f"[{k}/{len(tasks)}] {name}: failed: {done['error']}")
+            else:
+                _write_sequence(out, done)
+                summaries[name] = done["summary"]
+                line(f"[{k}/{len(tasks)}] {name}: "
+                     f"{thesis_report.sequence_line(done['summary'])}")  # fmt: skip
+            write_report()
+            bar.update(1)
     return write_report()
 
 
